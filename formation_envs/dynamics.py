@@ -1,0 +1,57 @@
+"""The plant (SPEC §1): N point masses in port-Hamiltonian form, discretised exactly.
+
+Per agent, with position q_i, momentum p_i = m_i q̇_i, friction D^r_i ≥ 0 and force u_i:
+
+    q̇_i = p_i / m_i,    ṗ_i = −D^r_i q̇_i + u_i,    H = Σ_i |p_i|² / (2 m_i).
+
+The plant is linear, so a force held over one control period ``dt`` (zero-order hold) has a
+closed-form solution. With a_i = D^r_i / m_i,
+
+    q̇(t+dt) = e^{−a dt} q̇ + φ₁ u/m,       q(t+dt) = q + φ₁ q̇ + φ₂ u/m,
+    φ₁ = (1 − e^{−a dt}) / a,               φ₂ = (dt − φ₁) / a,
+
+which tend to dt and dt²/2 as a → 0. Friction here is isotropic (D^r_i = c_i I_d).
+All functions are batched: positions and velocities are ``(B, N, d)``, parameters ``(B, N)``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+Array = np.ndarray
+
+_SERIES = 1e-3  # below this a·dt the φ's use their Taylor series (no cancellation)
+
+
+def zoh_coefficients(friction: Array, masses: Array, dt: float) -> tuple[Array, Array, Array]:
+    """Exact ZOH coefficients (e^{−a dt}, φ₁, φ₂) for a = friction / masses, each ``(B, N)``."""
+    x = np.asarray(friction, dtype=float) / np.asarray(masses, dtype=float) * dt
+    small = x < _SERIES
+    xs = np.where(small, 1.0, x)  # avoid 0/0 in the branch np.where discards
+    decay = np.exp(-x)
+    # f(x) = (1 − e^{−x})/x,  g(x) = (x − 1 + e^{−x})/x²
+    f = np.where(small, 1.0 - x / 2.0 + x**2 / 6.0 - x**3 / 24.0, -np.expm1(-xs) / xs)
+    g = np.where(small, 0.5 - x / 6.0 + x**2 / 24.0 - x**3 / 120.0, (xs + np.expm1(-xs)) / xs**2)
+    return decay, dt * f, dt**2 * g
+
+
+def zoh_step(
+    q: Array, qdot: Array, force: Array, masses: Array, friction: Array, dt: float
+) -> tuple[Array, Array]:
+    """Advance (q, q̇) by one control period under a constant force (exact, no Euler)."""
+    decay, phi1, phi2 = zoh_coefficients(friction, masses, dt)
+    acc = force / masses[..., None]
+    q_next = q + phi1[..., None] * qdot + phi2[..., None] * acc
+    qdot_next = decay[..., None] * qdot + phi1[..., None] * acc
+    return q_next, qdot_next
+
+
+def kinetic_energy(qdot: Array, masses: Array) -> Array:
+    """H = Σ_i m_i |q̇_i|² / 2 = Σ_i |p_i|² / (2 m_i), per formation ``(B,)``."""
+    return 0.5 * np.sum(masses * np.einsum("bni,bni->bn", qdot, qdot), axis=1)
+
+
+def tracking_energy(qdot: Array, masses: Array, target_velocity: Array) -> Array:
+    """Σ_i |p_i − m_i v*|² / (2 m_i) = Σ_i m_i |ξ_i|² / 2 with ξ_i = q̇_i − v*, shape ``(B,)``."""
+    xi = qdot - target_velocity[:, None, :]
+    return 0.5 * np.sum(masses * np.einsum("bni,bni->bn", xi, xi), axis=1)

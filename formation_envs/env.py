@@ -1,0 +1,267 @@
+"""The PettingZoo Parallel environment shared by all five tasks.
+
+The class docstring of each task module (``formation_envs.distance_v0`` …) is that task's page;
+this module documents what they have in common.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
+from pettingzoo.utils.conversions import parallel_to_aec, parallel_to_aec_wrapper
+
+from formation_envs.config import EnvConfig, check_positions, make_config, sample_start
+from formation_envs.core import FormationSim
+from formation_envs.observation import ObservationLayout
+
+Array = np.ndarray
+
+COMMON_DOC = """
+    **Agents.** ``agent_0 … agent_{N−1}``: point masses in R^d in port-Hamiltonian form
+    (SPEC §1): q̇_i = p_i/m_i, ṗ_i = −D^r_i q̇_i + u_i. The force u_i is held over each control
+    period ``dt`` and the plant is integrated exactly (zero-order hold, closed form).
+
+    **Action space.** ``Box(−max_force, max_force, (d,), float32)`` per agent: the force u_i in
+    newtons (signed). A NaN, inf, wrongly shaped or out-of-bounds action raises ``ValueError``;
+    nothing is clipped silently.
+
+    **Observation space.** ``Box(−inf, inf, (layout.size,), float32)``, local to the agent:
+    its velocity error ξ_i = q̇_i − v* and one slot per constraint it belongs to (relative
+    positions/velocities of the other members, target, error), padded to the largest degree with
+    a mask. Named slices: ``env.unwrapped.layout`` (:class:`~formation_envs.observation.
+    ObservationLayout`). ``state()`` is the global state [q − centroid, q̇ − v*].
+    Ground truth (not what agents observe): ``env.unwrapped.positions`` and
+    ``env.unwrapped.velocities``, ``(N, d)`` arrays.
+
+    **Rewards.** Shared by all agents: r = −dt · (H^cl + effort_weight · Σ_i |u_i|²), with the
+    closed-loop Hamiltonian H^cl = Σ_i |p_i − m_i v*|²/(2m_i) + formation energy (SPEC §3), after
+    the step. The episode cost is −Σ r.
+
+    **Starting state.** ``preset="paper"``: the paper's example exactly (SPEC §4). ``preset=None``
+    (default): a random placement of the target shape (a motion the constraints are invariant to)
+    plus Gaussian offsets of ``start_noise`` × mean constraint length per agent, zero velocity,
+    drawn from the env's RNG seeded by ``reset(seed=)``. ``initial_positions`` fixes the start.
+
+    **Episode end.** Agents are points: they may pass through each other. Terminated when two
+    agents that share a constraint come closer than ``collision_radius`` (0.05 m by default;
+    their bearing or angle becomes undefined) or the state stops being finite (the last
+    finite observation is returned). Truncated after ``max_steps`` steps.
+
+    **Info.** ``infos[agent]``: ``hamiltonian`` (H^cl), ``formation_error`` (max |e| over all
+    constraints), ``velocity_error`` (max_i |q̇_i − v*|), ``min_distance`` (any two agents),
+    ``min_constraint_distance`` (agents sharing a constraint), ``control_effort``
+    (Σ_i |u_i|² of the step).
+
+    **Arguments.** ``preset``, ``formation`` (a custom :class:`~formation_envs.Formation` of the
+    task's constraint types; it must be infinitesimally rigid unless ``allow_flexible=True``),
+    ``initial_positions`` (N, d), ``target_velocity`` v* (d,), ``masses`` m_i and ``friction``
+    D^r_i (a number or N numbers), ``dt`` (control period, default 0.05 s), ``max_steps``
+    (default: the paper example's horizon / dt), ``render_mode`` (``"human"``, ``"rgb_array"``),
+    ``collision_radius``, ``max_force`` (default 100 N), ``start_noise`` (default 0.3),
+    ``effort_weight`` (default 0.01).
+"""
+
+
+class FormationParallelEnv(ParallelEnv):
+    """Formation tracking with port-Hamiltonian point masses (one of the five tasks)."""
+
+    metadata: dict[str, Any] = {
+        "render_modes": ["human", "rgb_array"],
+        "render_fps": 20,
+        "is_parallelizable": True,
+        "name": "formation_v0",
+    }
+
+    def __init__(self, task: str, render_mode: str | None = None, **kwargs: Any) -> None:
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(
+                f"render_mode must be one of {self.metadata['render_modes']} or None, "
+                f"got {render_mode!r}"
+            )
+        self.config: EnvConfig = make_config(task, **kwargs)
+        self.metadata = {**self.metadata, "name": f"{task}_v0"}
+        self.render_mode = render_mode
+        cfg = self.config
+        n, d = cfg.n_agents, cfg.dim
+        self.possible_agents = [f"agent_{i}" for i in range(n)]
+        self.agents: list[str] = []
+        self.sim = FormationSim(
+            cfg.formation, cfg.masses[None], cfg.friction[None], cfg.target_velocity[None], cfg.dt
+        )
+        self.layout: ObservationLayout = self.sim.obs_builder.layout
+        obs_space = spaces.Box(-np.inf, np.inf, (self.layout.size,), np.float32)
+        act_space = spaces.Box(-cfg.max_force, cfg.max_force, (d,), np.float32)
+        self.observation_spaces = {a: obs_space for a in self.possible_agents}
+        self.action_spaces = {a: act_space for a in self.possible_agents}
+        self.state_space = spaces.Box(-np.inf, np.inf, (2 * n * d,), np.float32)
+        self._rng = np.random.default_rng()
+        self._step_count = 0
+        self._last_obs = np.zeros((n, self.layout.size), dtype=np.float32)
+        self._last_force = np.zeros((n, d))
+        self._renderer = None
+
+    # ------------------------------------------------------------------ spaces
+    def observation_space(self, agent: str) -> spaces.Box:
+        return self.observation_spaces[agent]
+
+    def action_space(self, agent: str) -> spaces.Box:
+        return self.action_spaces[agent]
+
+    # ------------------------------------------------------------------ ground truth
+    @property
+    def positions(self) -> Array:
+        """True positions q, ``(N, d)`` (ground truth; agents observe relative quantities)."""
+        return self.sim.q[0].copy()
+
+    @property
+    def velocities(self) -> Array:
+        """True velocities q̇, ``(N, d)`` (ground truth)."""
+        return self.sim.qdot[0].copy()
+
+    @property
+    def formation(self):
+        return self.config.formation
+
+    # ------------------------------------------------------------------ API
+    def reset(
+        self, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict[str, Array], dict[str, dict]]:
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        cfg = self.config
+        options = options or {}
+        unknown = set(options) - {"initial_positions"}
+        if unknown:
+            raise ValueError(f"unknown reset options {sorted(unknown)}; known: initial_positions")
+        if "initial_positions" in options:
+            q0 = check_positions(
+                options["initial_positions"], cfg.n_agents, cfg.dim, cfg.collision_radius,
+                "options['initial_positions']",
+            )
+        elif cfg.initial_positions is not None:
+            q0 = cfg.initial_positions
+        else:
+            q0 = sample_start(cfg, self._rng)
+        self.sim.set_state(q0[None], np.zeros((1, cfg.n_agents, cfg.dim)))
+        self.agents = list(self.possible_agents)
+        self._step_count = 0
+        self._last_force = np.zeros((cfg.n_agents, cfg.dim))
+        obs = self._observe()
+        infos = self._infos(0.0)
+        if self.render_mode == "human":
+            self.render()
+        return obs, infos
+
+    def step(self, actions: dict[str, Array]):
+        if not self.agents:
+            raise RuntimeError("step() called on a finished episode; call reset() first")
+        force = self._check_actions(actions)
+        self.sim.step(force[None])
+        self._step_count += 1
+        self._last_force = force
+        effort = float(np.sum(force**2))
+        cfg = self.config
+        finite = bool(self.sim.is_finite()[0])
+        if finite:
+            ham = float(self.sim.hamiltonian()[0])
+            finite = np.isfinite(ham)
+        if finite:
+            reward = -cfg.dt * (ham + cfg.effort_weight * effort)
+            collided = bool(self.sim.min_constraint_distance()[0] < cfg.collision_radius)
+            obs = self._observe()
+        else:
+            reward, collided, obs = 0.0, False, {a: o for a, o in zip(self.agents, self._last_obs)}
+        terminated = collided or not finite
+        truncated = not terminated and self._step_count >= cfg.max_steps
+        infos = self._infos(effort) if finite else {a: {"nonfinite_state": True} for a in self.agents}
+        rewards = {a: reward for a in self.agents}
+        terms = {a: terminated for a in self.agents}
+        truncs = {a: truncated for a in self.agents}
+        if terminated or truncated:
+            self.agents = []
+        if self.render_mode == "human" and finite:
+            self.render()
+        return obs, rewards, terms, truncs, infos
+
+    def state(self) -> Array:
+        return self.sim.global_state()[0].astype(np.float32)
+
+    def render(self):
+        if self.render_mode is None:
+            import gymnasium
+
+            gymnasium.logger.warn("render() called without a render_mode; nothing to draw")
+            return None
+        from formation_envs.render import FormationRenderer
+
+        if self._renderer is None:
+            self._renderer = FormationRenderer(self.config.formation, self.render_mode)
+        return self._renderer.draw(self.positions, self.config.target_velocity, self._step_count)
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    # ------------------------------------------------------------------ helpers
+    def _check_actions(self, actions: dict[str, Array]) -> Array:
+        cfg = self.config
+        if not isinstance(actions, dict):
+            raise ValueError(f"actions must be a dict agent -> force, got {type(actions).__name__}")
+        missing = [a for a in self.agents if a not in actions]
+        extra = [a for a in actions if a not in self.agents]
+        if missing or extra:
+            raise ValueError(f"actions must name every live agent: missing {missing}, extra {extra}")
+        force = np.zeros((cfg.n_agents, cfg.dim))
+        for a in self.agents:  # dict → array: O(N) bookkeeping, not physics
+            u = np.asarray(actions[a], dtype=float)
+            if u.shape != (cfg.dim,):
+                raise ValueError(f"action of {a} must have shape ({cfg.dim},), got {u.shape}")
+            force[int(a.rsplit("_", 1)[1])] = u
+        bad = ~np.isfinite(force)
+        if bad.any():
+            raise ValueError(f"action of agent_{np.argwhere(bad)[0, 0]} is not finite: NaN or inf")
+        over = np.abs(force) > cfg.max_force * (1 + 1e-6)
+        if over.any():
+            i = np.argwhere(over)[0, 0]
+            raise ValueError(
+                f"action of agent_{i} = {force[i]} exceeds the action space bound ±{cfg.max_force}"
+            )
+        return force
+
+    def _observe(self) -> dict[str, Array]:
+        obs = self.sim.observations()[0].astype(np.float32)
+        self._last_obs = obs
+        return {a: obs[int(a.rsplit("_", 1)[1])] for a in self.agents}
+
+    def _infos(self, effort: float) -> dict[str, dict]:
+        info = {
+            "hamiltonian": float(self.sim.hamiltonian()[0]),
+            "formation_error": float(self.sim.formation_error()[0]),
+            "velocity_error": float(self.sim.velocity_error()[0]),
+            "min_distance": float(self.sim.min_distance()[0]),
+            "min_constraint_distance": float(self.sim.min_constraint_distance()[0]),
+            "control_effort": effort,
+        }
+        return {a: dict(info) for a in self.agents}
+
+
+def make_env_fns(task: str, doc: str):
+    """``raw_env``, ``env`` and ``parallel_env`` constructors for one task module."""
+
+    def parallel_env(**kwargs: Any) -> FormationParallelEnv:
+        return FormationParallelEnv(task, **kwargs)
+
+    def raw_env(**kwargs: Any):
+        return parallel_to_aec_wrapper(parallel_env(**kwargs))
+
+    def env(**kwargs: Any):
+        return parallel_to_aec(parallel_env(**kwargs))
+
+    for fn in (parallel_env, raw_env, env):
+        fn.__doc__ = doc + COMMON_DOC
+        fn.__module__ = f"formation_envs.{task}_v0"
+    return env, parallel_env, raw_env

@@ -1,0 +1,203 @@
+"""The five tasks and the paper's Section 5 examples as presets (SPEC §4).
+
+Agent numbers here are 0-based: the paper's agent k is index k − 1.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from formation_envs.constraints import Angle, Bearing, Displacement, Distance
+from formation_envs.formation import Formation
+
+Array = np.ndarray
+
+_R2 = float(np.sqrt(2.0))
+_S = _R2 / 2.0
+_PI = float(np.pi)
+
+#: Initial positions of the paper's examples 1–3 (diamond, agents 1..4).
+_DIAMOND_START = ((1.0, 1.0), (2.0, 1.0), (2.0, 2.0), (3.0, 2.0))
+
+
+@dataclass(frozen=True)
+class PaperExample:
+    """One of the paper's simulation examples: the formation, q(0), v* and a horizon (s)."""
+
+    name: str
+    formation: Formation
+    initial_positions: Array
+    target_velocity: Array
+    horizon: float
+    description: str = ""
+
+
+@dataclass(frozen=True)
+class Task:
+    """A formation task: which constraint types it accepts and its paper presets."""
+
+    name: str
+    kinds: frozenset[str]
+    presets: dict[str, PaperExample] = field(repr=False)
+    default_preset: str = "paper"
+
+    def check_formation(self, formation: Formation) -> None:
+        """Raise ``ValueError`` if ``formation`` uses a constraint type this task does not take."""
+        wrong = [c for c in formation.constraints if c.kind not in self.kinds]
+        if wrong:
+            allowed = ", ".join(sorted(self.kinds))
+            raise ValueError(
+                f"the {self.name} task takes {allowed} constraints only; got {wrong[0]!r}"
+            )
+
+
+def _displacement_line() -> Formation:
+    return Formation(
+        4,
+        2,
+        [
+            Displacement(0, 1, (-1.0, 1.0)),
+            Displacement(1, 2, (1.0, 1.0)),
+            Displacement(2, 3, (1.0, -1.0)),
+        ],
+    )
+
+
+def _displacement_ring() -> Formation:
+    return Formation(
+        4,
+        2,
+        [
+            Displacement(0, 1, (-1.0, 1.0)),
+            Displacement(1, 2, (1.0, 1.0)),
+            Displacement(2, 3, (1.0, -1.0)),
+            Displacement(3, 0, (-1.0, -1.0)),
+        ],
+    )
+
+
+#: Graph B3 of examples 2 and 3: edges (1→2), (2→3), (3→4), (4→1), (4→2).
+_B3 = ((0, 1), (1, 2), (2, 3), (3, 0), (3, 1))
+
+
+def _distance_b3() -> Formation:
+    # Erratum (SPEC §4.2): the printed sides √2/2 with diagonal 2 cannot be realised.
+    targets = (_R2, _R2, _R2, _R2, 2.0)
+    return Formation(4, 2, [Distance(t, h, d) for (t, h), d in zip(_B3, targets)])
+
+
+def _bearing_b3() -> Formation:
+    targets = ((-_S, _S), (_S, _S), (_S, -_S), (-_S, -_S), (-1.0, 0.0))
+    return Formation(4, 2, [Bearing(t, h, s) for (t, h), s in zip(_B3, targets)])
+
+
+def _angle_two_triangles() -> Formation:
+    """Triangles (1,2,3) and (1,3,4) sharing edge 1–3 (docs/paper_choices.md).
+
+    θ1 = ∠(2,1,3) = π/2 at agent 1, φ1 = ∠(1,2,3) = π/4 at agent 2,
+    θ2 = ∠(3,1,4) = π/4 at agent 1, φ2 = ∠(1,4,3) = π/4 at agent 4.
+    """
+    return Formation(
+        4,
+        2,
+        [
+            Angle(0, 1, 2, _PI / 2),
+            Angle(1, 0, 2, _PI / 4),
+            Angle(0, 2, 3, _PI / 4),
+            Angle(3, 0, 2, _PI / 4),
+        ],
+    )
+
+
+def _heterogeneous_diamond() -> Formation:
+    """The diamond 1=(1,2), 2=(2,3), 3=(2,1), 4=(3,2) with the printed five constraints and one
+    completing distance (docs/paper_choices.md): θ = ∠(2,1,3) = π/2, φ = ∠(2,1,4) = π/4,
+    d(1,2) = √2, s(3→2) = (0,1), s(1→4) = (1,0), completion d(2,4) = √2.
+    """
+    return Formation(
+        4,
+        2,
+        [
+            Angle(0, 1, 2, _PI / 2),
+            Angle(0, 1, 3, _PI / 4),
+            Distance(0, 1, _R2),
+            Bearing(2, 1, (0.0, 1.0)),
+            Bearing(0, 3, (1.0, 0.0)),
+            Distance(1, 3, _R2),
+        ],
+    )
+
+
+def _example(name, formation, q0, v, horizon, description) -> PaperExample:
+    return PaperExample(
+        name=name,
+        formation=formation,
+        initial_positions=np.array(q0, dtype=float),
+        target_velocity=np.array(v, dtype=float),
+        horizon=float(horizon),
+        description=description,
+    )
+
+
+def _build_tasks() -> dict[str, Task]:
+    one = (1.0, 1.0)
+    three = (3.0, 3.0)
+    return {
+        "displacement": Task(
+            "displacement",
+            frozenset({"displacement"}),
+            {
+                "paper": _example(
+                    "paper", _displacement_ring(), _DIAMOND_START, one, 20.0,
+                    "Example 1, cyclic ring graph",
+                ),
+                "paper_line": _example(
+                    "paper_line", _displacement_line(), _DIAMOND_START, one, 20.0,
+                    "Example 1, acyclic line graph",
+                ),
+            },
+        ),
+        "distance": Task(
+            "distance",
+            frozenset({"distance"}),
+            {"paper": _example("paper", _distance_b3(), _DIAMOND_START, one, 20.0, "Example 2")},
+        ),
+        "bearing": Task(
+            "bearing",
+            frozenset({"bearing"}),
+            {"paper": _example("paper", _bearing_b3(), _DIAMOND_START, one, 20.0, "Example 3")},
+        ),
+        "angle": Task(
+            "angle",
+            frozenset({"angle"}),
+            {
+                "paper": _example(
+                    "paper",
+                    _angle_two_triangles(),
+                    ((3.1357, 3.1311), (4.1515, 4.0342), (4.1486, 2.1412), (3.0784, 0.0064)),
+                    three,
+                    50.0,
+                    "Example 4",
+                )
+            },
+        ),
+        "heterogeneous": Task(
+            "heterogeneous",
+            frozenset({"displacement", "distance", "bearing", "angle"}),
+            {
+                "paper": _example(
+                    "paper",
+                    _heterogeneous_diamond(),
+                    ((1.0844, 2.1311), (2.1831, 3.0071), (2.1584, 1.1698), (3.1919, 2.1868)),
+                    three,
+                    30.0,
+                    "Example 5",
+                )
+            },
+        ),
+    }
+
+
+TASKS: dict[str, Task] = _build_tasks()
