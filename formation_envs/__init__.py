@@ -1,7 +1,31 @@
-"""formation_envs: multi-agent formation control environments in port-Hamiltonian form."""
+"""formation_envs: multi-agent formation control environments in port-Hamiltonian form.
+
+Task modules (PettingZoo): ``displacement_v0``, ``distance_v0``, ``bearing_v0``, ``angle_v0``,
+``heterogeneous_v0``. Importing the package registers the centralised gymnasium views
+``formation_envs/<Task>-v0``.
+"""
 
 from formation_envs.constraints import Angle, Bearing, Displacement, Distance
 from formation_envs.formation import Formation, RigidityReport
+from formation_envs.observation import ObservationLayout
+from formation_envs.registration import GYM_IDS, register_all
+from formation_envs.tasks import TASKS
 
-__all__ = ["Angle", "Bearing", "Displacement", "Distance", "Formation", "RigidityReport"]
+register_all()
+
+#: The PettingZoo task modules, by task name.
+TASK_MODULES: dict[str, str] = {name: f"formation_envs.{name}_v0" for name in TASKS}
+
+__all__ = [
+    "GYM_IDS",
+    "TASKS",
+    "TASK_MODULES",
+    "Angle",
+    "Bearing",
+    "Displacement",
+    "Distance",
+    "Formation",
+    "ObservationLayout",
+    "RigidityReport",
+]
 __version__ = "0.1.0"

@@ -6,8 +6,6 @@ The world owns the physics and the formation quantities; environments own the AP
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from formation_envs.dynamics import tracking_energy, zoh_step
@@ -15,13 +13,6 @@ from formation_envs.formation import Formation
 from formation_envs.observation import ObservationBuilder
 
 Array = np.ndarray
-
-
-@dataclass(frozen=True)
-class CostWeights:
-    """Reward r = −dt · (H^cl + effort · Σ_i |u_i|²) (shared by all agents)."""
-
-    effort: float = 0.01
 
 
 class FormationSim:

@@ -6,6 +6,7 @@ this module documents what they have in common.
 
 from __future__ import annotations
 
+import warnings
 from typing import Any
 
 import numpy as np
@@ -13,8 +14,8 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec, parallel_to_aec_wrapper
 
-from formation_envs.config import EnvConfig, check_positions, make_config, sample_start
-from formation_envs.core import FormationSim
+from formation_envs.config import EnvConfig, make_config
+from formation_envs.engine import Engine
 from formation_envs.observation import ObservationLayout
 
 Array = np.ndarray
@@ -87,20 +88,15 @@ class FormationParallelEnv(ParallelEnv):
         cfg = self.config
         n, d = cfg.n_agents, cfg.dim
         self.possible_agents = [f"agent_{i}" for i in range(n)]
+        self.agent_index = {a: i for i, a in enumerate(self.possible_agents)}
         self.agents: list[str] = []
-        self.sim = FormationSim(
-            cfg.formation, cfg.masses[None], cfg.friction[None], cfg.target_velocity[None], cfg.dt
-        )
-        self.layout: ObservationLayout = self.sim.obs_builder.layout
+        self.engine = Engine(cfg, num_envs=1)
+        self.layout: ObservationLayout = self.engine.layout
         obs_space = spaces.Box(-np.inf, np.inf, (self.layout.size,), np.float32)
         act_space = spaces.Box(-cfg.max_force, cfg.max_force, (d,), np.float32)
         self.observation_spaces = {a: obs_space for a in self.possible_agents}
         self.action_spaces = {a: act_space for a in self.possible_agents}
         self.state_space = spaces.Box(-np.inf, np.inf, (2 * n * d,), np.float32)
-        self._rng = np.random.default_rng()
-        self._step_count = 0
-        self._last_obs = np.zeros((n, self.layout.size), dtype=np.float32)
-        self._last_force = np.zeros((n, d))
         self._renderer = None
 
     # ------------------------------------------------------------------ spaces
@@ -112,14 +108,18 @@ class FormationParallelEnv(ParallelEnv):
 
     # ------------------------------------------------------------------ ground truth
     @property
+    def sim(self):
+        return self.engine.sim
+
+    @property
     def positions(self) -> Array:
         """True positions q, ``(N, d)`` (ground truth; agents observe relative quantities)."""
-        return self.sim.q[0].copy()
+        return self.engine.sim.q[0].copy()
 
     @property
     def velocities(self) -> Array:
         """True velocities q̇, ``(N, d)`` (ground truth)."""
-        return self.sim.qdot[0].copy()
+        return self.engine.sim.qdot[0].copy()
 
     @property
     def formation(self):
@@ -130,64 +130,36 @@ class FormationParallelEnv(ParallelEnv):
         self, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[dict[str, Array], dict[str, dict]]:
         if seed is not None:
-            self._rng = np.random.default_rng(seed)
-        cfg = self.config
-        options = options or {}
+            self.engine.seed(seed, 0)
+        options = dict(options or {})
         unknown = set(options) - {"initial_positions"}
-        if unknown:
-            raise ValueError(f"unknown reset options {sorted(unknown)}; known: initial_positions")
-        if "initial_positions" in options:
-            q0 = check_positions(
-                options["initial_positions"], cfg.n_agents, cfg.dim, cfg.collision_radius,
-                "options['initial_positions']",
-            )
-        elif cfg.initial_positions is not None:
-            q0 = cfg.initial_positions
-        else:
-            q0 = sample_start(cfg, self._rng)
-        self.sim.set_state(q0[None], np.zeros((1, cfg.n_agents, cfg.dim)))
+        if unknown:  # PettingZoo's API test passes arbitrary options: warn, do not fail
+            warnings.warn(f"ignoring unknown reset options {sorted(unknown)}", stacklevel=2)
+        obs = self.engine.reset(initial_positions=options.get("initial_positions"))[0]
         self.agents = list(self.possible_agents)
-        self._step_count = 0
-        self._last_force = np.zeros((cfg.n_agents, cfg.dim))
-        obs = self._observe()
-        infos = self._infos(0.0)
+        infos = self._infos(self.engine.infos())
         if self.render_mode == "human":
             self.render()
-        return obs, infos
+        return self._per_agent(obs), infos
 
     def step(self, actions: dict[str, Array]):
         if not self.agents:
             raise RuntimeError("step() called on a finished episode; call reset() first")
-        force = self._check_actions(actions)
-        self.sim.step(force[None])
-        self._step_count += 1
-        self._last_force = force
-        effort = float(np.sum(force**2))
-        cfg = self.config
-        finite = bool(self.sim.is_finite()[0])
-        if finite:
-            ham = float(self.sim.hamiltonian()[0])
-            finite = np.isfinite(ham)
-        if finite:
-            reward = -cfg.dt * (ham + cfg.effort_weight * effort)
-            collided = bool(self.sim.min_constraint_distance()[0] < cfg.collision_radius)
-            obs = self._observe()
-        else:
-            reward, collided, obs = 0.0, False, {a: o for a, o in zip(self.agents, self._last_obs)}
-        terminated = collided or not finite
-        truncated = not terminated and self._step_count >= cfg.max_steps
-        infos = self._infos(effort) if finite else {a: {"nonfinite_state": True} for a in self.agents}
+        result = self.engine.step(self._force(actions)[None])
+        obs = self._per_agent(result.observations[0])
+        reward = float(result.rewards[0])
         rewards = {a: reward for a in self.agents}
-        terms = {a: terminated for a in self.agents}
-        truncs = {a: truncated for a in self.agents}
-        if terminated or truncated:
+        terms = {a: bool(result.terminated[0]) for a in self.agents}
+        truncs = {a: bool(result.truncated[0]) for a in self.agents}
+        infos = self._infos(result.infos)
+        if result.terminated[0] or result.truncated[0]:
             self.agents = []
-        if self.render_mode == "human" and finite:
+        if self.render_mode == "human":
             self.render()
         return obs, rewards, terms, truncs, infos
 
     def state(self) -> Array:
-        return self.sim.global_state()[0].astype(np.float32)
+        return self.engine.sim.global_state()[0].astype(np.float32)
 
     def render(self):
         if self.render_mode is None:
@@ -199,7 +171,9 @@ class FormationParallelEnv(ParallelEnv):
 
         if self._renderer is None:
             self._renderer = FormationRenderer(self.config.formation, self.render_mode)
-        return self._renderer.draw(self.positions, self.config.target_velocity, self._step_count)
+        return self._renderer.draw(
+            self.positions, self.config.target_velocity, int(self.engine.steps[0]) * self.config.dt
+        )
 
     def close(self) -> None:
         if self._renderer is not None:
@@ -207,7 +181,8 @@ class FormationParallelEnv(ParallelEnv):
             self._renderer = None
 
     # ------------------------------------------------------------------ helpers
-    def _check_actions(self, actions: dict[str, Array]) -> Array:
+    def _force(self, actions: dict[str, Array]) -> Array:
+        """The (N, d) force array from an action dict (shape checked here, values by Engine)."""
         cfg = self.config
         if not isinstance(actions, dict):
             raise ValueError(f"actions must be a dict agent -> force, got {type(actions).__name__}")
@@ -220,32 +195,14 @@ class FormationParallelEnv(ParallelEnv):
             u = np.asarray(actions[a], dtype=float)
             if u.shape != (cfg.dim,):
                 raise ValueError(f"action of {a} must have shape ({cfg.dim},), got {u.shape}")
-            force[int(a.rsplit("_", 1)[1])] = u
-        bad = ~np.isfinite(force)
-        if bad.any():
-            raise ValueError(f"action of agent_{np.argwhere(bad)[0, 0]} is not finite: NaN or inf")
-        over = np.abs(force) > cfg.max_force * (1 + 1e-6)
-        if over.any():
-            i = np.argwhere(over)[0, 0]
-            raise ValueError(
-                f"action of agent_{i} = {force[i]} exceeds the action space bound ±{cfg.max_force}"
-            )
+            force[self.agent_index[a]] = u
         return force
 
-    def _observe(self) -> dict[str, Array]:
-        obs = self.sim.observations()[0].astype(np.float32)
-        self._last_obs = obs
-        return {a: obs[int(a.rsplit("_", 1)[1])] for a in self.agents}
+    def _per_agent(self, obs: Array) -> dict[str, Array]:
+        return {a: obs[self.agent_index[a]] for a in self.agents}
 
-    def _infos(self, effort: float) -> dict[str, dict]:
-        info = {
-            "hamiltonian": float(self.sim.hamiltonian()[0]),
-            "formation_error": float(self.sim.formation_error()[0]),
-            "velocity_error": float(self.sim.velocity_error()[0]),
-            "min_distance": float(self.sim.min_distance()[0]),
-            "min_constraint_distance": float(self.sim.min_constraint_distance()[0]),
-            "control_effort": effort,
-        }
+    def _infos(self, infos: dict[str, Array]) -> dict[str, dict]:
+        info = {k: float(v[0]) for k, v in infos.items()}
         return {a: dict(info) for a in self.agents}
 
 

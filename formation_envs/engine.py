@@ -1,0 +1,155 @@
+"""Episode logic for B copies at once: resets, rewards, termination and infos, batched.
+
+Every environment form (PettingZoo Parallel, gymnasium centralised, the vector envs) is a thin
+API over an :class:`Engine`; the single environments use B = 1, so the physics and the episode
+rules are written once.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from formation_envs.config import EnvConfig, check_positions, sample_start
+from formation_envs.core import FormationSim
+
+Array = np.ndarray
+
+INFO_KEYS: tuple[str, ...] = (
+    "hamiltonian",
+    "formation_error",
+    "velocity_error",
+    "min_distance",
+    "min_constraint_distance",
+    "control_effort",
+)
+
+
+@dataclass
+class StepResult:
+    """Batched outcome of one step; arrays have leading axis B."""
+
+    observations: Array  # (B, N, obs_size) float32
+    rewards: Array  # (B,)
+    terminated: Array  # (B,) bool
+    truncated: Array  # (B,) bool
+    infos: dict[str, Array]  # INFO_KEYS -> (B,)
+
+
+class Engine:
+    """B copies of one configured task. Each copy has its own RNG stream (``seed + 0`` …).
+
+    Args:
+        config: the validated :class:`~formation_envs.config.EnvConfig`.
+        num_envs: B.
+    """
+
+    def __init__(self, config: EnvConfig, num_envs: int = 1) -> None:
+        if int(num_envs) != num_envs or num_envs < 1:
+            raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
+        self.config = config
+        self.num_envs = b = int(num_envs)
+        n, d = config.n_agents, config.dim
+        self.sim = FormationSim(
+            config.formation,
+            np.broadcast_to(config.masses, (b, n)).copy(),
+            np.broadcast_to(config.friction, (b, n)).copy(),
+            np.broadcast_to(config.target_velocity, (b, d)).copy(),
+            config.dt,
+        )
+        self.layout = self.sim.obs_builder.layout
+        self.rngs = [np.random.default_rng() for _ in range(b)]
+        self.steps = np.zeros(b, dtype=np.int64)
+        self.last_obs = np.zeros((b, n, self.layout.size), dtype=np.float32)
+        self.last_force = np.zeros((b, n, d))
+
+    # ------------------------------------------------------------------ reset
+    def seed(self, seed: int | None, index: int) -> None:
+        """Restart copy ``index``'s RNG stream from ``seed``."""
+        self.rngs[index] = np.random.default_rng(seed)
+
+    def reset(self, indices: Array | None = None, initial_positions: Array | None = None) -> Array:
+        """Start new episodes in copies ``indices`` (default: all); returns their observations.
+
+        ``initial_positions`` (N, d) overrides the configured or random start for these copies.
+        """
+        cfg = self.config
+        idx = np.arange(self.num_envs) if indices is None else np.asarray(indices, dtype=np.intp)
+        if initial_positions is not None:
+            q0 = check_positions(
+                initial_positions, cfg.n_agents, cfg.dim, cfg.collision_radius, "initial_positions"
+            )
+            starts = np.broadcast_to(q0, (len(idx), *q0.shape))
+        elif cfg.initial_positions is not None:
+            starts = np.broadcast_to(cfg.initial_positions, (len(idx), cfg.n_agents, cfg.dim))
+        else:  # one draw per resetting copy, from its own stream (resets are not the hot path)
+            starts = np.stack([sample_start(cfg, self.rngs[k]) for k in idx])
+        self.sim.q[idx] = starts
+        self.sim.qdot[idx] = 0.0
+        self.steps[idx] = 0
+        self.last_force[idx] = 0.0
+        obs = self.sim.observations().astype(np.float32)
+        self.last_obs[idx] = obs[idx]
+        return obs[idx]
+
+    # ------------------------------------------------------------------ step
+    def check_force(self, force: Array) -> Array:
+        """Validate a batched force (B, N, d): shape, finiteness, action-space bounds."""
+        cfg = self.config
+        force = np.asarray(force, dtype=float)
+        shape = (self.num_envs, cfg.n_agents, cfg.dim)
+        if force.shape != shape:
+            raise ValueError(f"force must have shape {shape}, got {force.shape}")
+        bad = ~np.isfinite(force)
+        if bad.any():
+            b, i, _ = np.argwhere(bad)[0]
+            raise ValueError(f"action of agent_{i} (copy {b}) is not finite: NaN or inf")
+        over = np.abs(force) > cfg.max_force * (1 + 1e-6)
+        if over.any():
+            b, i, _ = np.argwhere(over)[0]
+            raise ValueError(
+                f"action of agent_{i} (copy {b}) = {force[b, i]} exceeds the action space "
+                f"bound ±{cfg.max_force}"
+            )
+        return force
+
+    def step(self, force: Array) -> StepResult:
+        """Apply a validated force (B, N, d) for one control period, in every copy."""
+        cfg = self.config
+        force = self.check_force(force)
+        q_prev, qdot_prev = self.sim.q, self.sim.qdot
+        self.sim.step(force)
+        self.steps += 1
+        self.last_force = force
+        effort = np.einsum("bni,bni->b", force, force)
+        finite = self.sim.is_finite()
+        if not finite.all():  # freeze broken copies at their last finite state: no NaN leaks
+            self.sim.q[~finite] = q_prev[~finite]
+            self.sim.qdot[~finite] = qdot_prev[~finite]
+        infos = self.infos(effort)
+        finite &= np.isfinite(infos["hamiltonian"])
+        rewards = np.where(
+            finite, -cfg.dt * (infos["hamiltonian"] + cfg.effort_weight * effort), 0.0
+        )
+        obs = self.sim.observations().astype(np.float32)
+        obs[~finite] = self.last_obs[~finite]
+        self.last_obs = obs
+        terminated = (infos["min_constraint_distance"] < cfg.collision_radius) | ~finite
+        truncated = ~terminated & (self.steps >= cfg.max_steps)
+        return StepResult(obs, rewards, terminated, truncated, infos)
+
+    def infos(self, effort: Array | None = None) -> dict[str, Array]:
+        """The info quantities of every copy, each ``(B,)``."""
+        sim = self.sim
+        return {
+            "hamiltonian": sim.hamiltonian(),
+            "formation_error": sim.formation_error(),
+            "velocity_error": sim.velocity_error(),
+            "min_distance": sim.min_distance(),
+            "min_constraint_distance": sim.min_constraint_distance(),
+            "control_effort": np.zeros(self.num_envs) if effort is None else effort,
+        }
+
+    def observations(self) -> Array:
+        return self.sim.observations().astype(np.float32)

@@ -1,0 +1,105 @@
+"""Centralised gymnasium view of a task: the joint observation and the joint action.
+
+``gymnasium.make("formation_envs/Distance-v0", **kwargs)`` takes the same keyword arguments as
+``distance_v0.parallel_env`` and steps the same :class:`~formation_envs.engine.Engine`.
+
+Observation: the agents' local observations stacked in agent order and flattened,
+``(N · obs_size,)``. Action: the agents' forces stacked and flattened, ``(N · d,)``, same bounds.
+Reward, termination, truncation (at ``max_steps``, handled by the env itself) and info keys are
+those of the PettingZoo form.
+"""
+
+from __future__ import annotations
+
+import warnings
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from formation_envs.config import make_config
+from formation_envs.engine import Engine
+
+Array = np.ndarray
+
+
+class FormationGymEnv(gym.Env):
+    """A formation task as one centralised agent (see the module docstring)."""
+
+    metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 20}
+
+    def __init__(self, task: str, render_mode: str | None = None, **kwargs: Any) -> None:
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(
+                f"render_mode must be one of {self.metadata['render_modes']} or None, "
+                f"got {render_mode!r}"
+            )
+        self.task = task
+        self.config = make_config(task, **kwargs)
+        self.render_mode = render_mode
+        self.engine = Engine(self.config, num_envs=1)
+        self.layout = self.engine.layout
+        n, d = self.config.n_agents, self.config.dim
+        self.observation_space = spaces.Box(-np.inf, np.inf, (n * self.layout.size,), np.float32)
+        mf = self.config.max_force
+        self.action_space = spaces.Box(-mf, mf, (n * d,), np.float32)
+        self._renderer = None
+
+    @property
+    def positions(self) -> Array:
+        """True positions q, ``(N, d)`` (ground truth)."""
+        return self.engine.sim.q[0].copy()
+
+    @property
+    def velocities(self) -> Array:
+        """True velocities q̇, ``(N, d)`` (ground truth)."""
+        return self.engine.sim.qdot[0].copy()
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        self.engine.rngs[0] = self.np_random  # one RNG: gymnasium's, seeded by reset(seed=)
+        options = dict(options or {})
+        unknown = set(options) - {"initial_positions"}
+        if unknown:  # PettingZoo's API test passes arbitrary options: warn, do not fail
+            warnings.warn(f"ignoring unknown reset options {sorted(unknown)}", stacklevel=2)
+        obs = self.engine.reset(initial_positions=options.get("initial_positions"))
+        if self.render_mode == "human":
+            self.render()
+        return obs.reshape(-1), self._info(self.engine.infos())
+
+    def step(self, action: Array):
+        n, d = self.config.n_agents, self.config.dim
+        action = np.asarray(action, dtype=float)
+        if action.shape != (n * d,):
+            raise ValueError(f"action must have shape ({n * d},) (N·d forces), got {action.shape}")
+        result = self.engine.step(action.reshape(1, n, d))
+        if self.render_mode == "human":
+            self.render()
+        return (
+            result.observations[0].reshape(-1),
+            float(result.rewards[0]),
+            bool(result.terminated[0]),
+            bool(result.truncated[0]),
+            self._info(result.infos),
+        )
+
+    def render(self):
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode; nothing to draw")
+            return None
+        from formation_envs.render import FormationRenderer
+
+        if self._renderer is None:
+            self._renderer = FormationRenderer(self.config.formation, self.render_mode)
+        t = int(self.engine.steps[0]) * self.config.dt
+        return self._renderer.draw(self.positions, self.config.target_velocity, t)
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    @staticmethod
+    def _info(infos: dict[str, Array]) -> dict[str, float]:
+        return {k: float(v[0]) for k, v in infos.items()}

@@ -1,0 +1,25 @@
+"""gymnasium registration: ``formation_envs/<Task>-v0`` for every task (centralised view)."""
+
+from __future__ import annotations
+
+from gymnasium.envs.registration import register, registry
+
+#: gymnasium id -> task name; tests iterate over this table.
+GYM_IDS: dict[str, str] = {
+    "formation_envs/Displacement-v0": "displacement",
+    "formation_envs/Distance-v0": "distance",
+    "formation_envs/Bearing-v0": "bearing",
+    "formation_envs/Angle-v0": "angle",
+    "formation_envs/Heterogeneous-v0": "heterogeneous",
+}
+
+
+def register_all() -> None:
+    for env_id, task in GYM_IDS.items():
+        if env_id not in registry:
+            register(
+                id=env_id,
+                entry_point="formation_envs.gym_env:FormationGymEnv",
+                kwargs={"task": task},
+                disable_env_checker=False,
+            )

@@ -1,0 +1,106 @@
+"""Drawing: agents, constraint edges coloured by their error, the target shape as a ghost.
+
+matplotlib is imported here only (``pip install formation-envs[render]``). ``rgb_array`` draws
+off-screen with the Agg canvas; ``human`` opens a window and updates it each frame.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from formation_envs.formation import _INVARIANCE, Formation
+
+Array = np.ndarray
+
+
+def _require_matplotlib():
+    try:
+        import matplotlib
+    except ImportError as exc:  # pragma: no cover - depends on the install
+        raise ImportError(
+            "rendering needs matplotlib: pip install 'formation-envs[render]'"
+        ) from exc
+    return matplotlib
+
+
+def align_ghost(formation: Formation, positions: Array) -> Array:
+    """The reference shape moved onto ``positions`` by the motions the constraints allow
+    (least-squares Procrustes: translation, plus rotation / scaling where invariant)."""
+    ref = formation.reference_positions - formation.reference_positions.mean(axis=0)
+    centre = positions.mean(axis=0)
+    cur = positions - centre
+    rotation = all(_INVARIANCE[k][0] for k in formation.kinds)
+    scaling = all(_INVARIANCE[k][1] for k in formation.kinds)
+    if rotation:
+        u, _, vt = np.linalg.svd(ref.T @ cur)
+        rot = u @ vt
+        if np.linalg.det(rot) < 0:
+            u[:, -1] = -u[:, -1]
+            rot = u @ vt
+        ref = ref @ rot
+    if scaling:
+        denom = float(np.sum(ref**2))
+        if denom > 0:
+            ref = ref * max(float(np.sum(ref * cur)) / denom, 1e-3)
+    return ref + centre
+
+
+class FormationRenderer:
+    """Draws one formation frame by frame (2-D; a 3-D formation is drawn in its x–y plane)."""
+
+    def __init__(self, formation: Formation, render_mode: str) -> None:
+        mpl = _require_matplotlib()
+        self.formation = formation
+        self.render_mode = render_mode
+        if render_mode == "rgb_array":
+            from matplotlib.backends.backend_agg import FigureCanvasAgg
+            from matplotlib.figure import Figure
+
+            self.fig = Figure(figsize=(5, 5), dpi=80)
+            FigureCanvasAgg(self.fig)
+            self._plt = None
+        else:
+            import matplotlib.pyplot as plt
+
+            plt.ion()
+            self.fig = plt.figure(figsize=(5, 5), dpi=80)
+            self._plt = plt
+        self.ax = self.fig.add_subplot(1, 1, 1)
+        self._cmap = mpl.colormaps["viridis"]
+
+    def draw(self, positions: Array, target_velocity: Array, time: float) -> Array | None:
+        f, ax = self.formation, self.ax
+        q = np.asarray(positions)[:, :2]
+        ax.clear()
+        ghost = align_ghost(f, np.asarray(positions))[:, :2]
+        pairs = f.sensing_pairs
+        for i, j in pairs:
+            ax.plot(*ghost[[i, j]].T, color="0.8", lw=1.0, ls="--", zorder=1)
+        ax.scatter(*ghost.T, s=60, facecolors="none", edgecolors="0.7", zorder=1)
+        err = f.constraint_errors(np.asarray(positions))[0]
+        scale = max(float(err.max()), 1e-9)
+        for c, e in zip(f.constraints, err):
+            legs = [(c.vertex, c.b), (c.vertex, c.c)] if c.kind == "angle" else [(c.tail, c.head)]
+            for i, j in legs:
+                ax.plot(*q[[i, j]].T, color=self._cmap(min(e / scale, 1.0)), lw=2.0, zorder=2)
+        ax.scatter(*q.T, s=80, c="tab:red", zorder=3)
+        for k, p in enumerate(q):
+            ax.annotate(str(k + 1), p, textcoords="offset points", xytext=(5, 5), fontsize=9)
+        centre = q.mean(axis=0)
+        v = np.asarray(target_velocity)[:2]
+        ax.arrow(*centre, *(0.3 * v), width=0.02, color="tab:blue", alpha=0.5, zorder=2)
+        span = max(float(np.ptp(np.vstack([q, ghost]), axis=0).max()), 1.0) * 0.75 + 0.5
+        ax.set_xlim(centre[0] - span, centre[0] + span)
+        ax.set_ylim(centre[1] - span, centre[1] + span)
+        ax.set_aspect("equal")
+        ax.set_title(f"t = {time:.2f} s   max |e| = {err.max():.3g}")
+        if self.render_mode == "rgb_array":
+            self.fig.canvas.draw()
+            return np.asarray(self.fig.canvas.buffer_rgba())[..., :3].copy()
+        self.fig.canvas.draw_idle()
+        self._plt.pause(0.001)
+        return None
+
+    def close(self) -> None:
+        if self._plt is not None:
+            self._plt.close(self.fig)
