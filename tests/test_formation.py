@@ -1,0 +1,237 @@
+"""Formation specs (SPEC §5): realisation, rigidity, ``from_shape`` and validation errors."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+from scipy.spatial import Delaunay
+
+from formation_envs import TASKS, Angle, Bearing, Displacement, Distance, Formation
+
+R2 = float(np.sqrt(2.0))
+B3 = ((0, 1), (1, 2), (2, 3), (3, 0), (3, 1))  # graph B3 of the paper (0-based)
+SQUARE = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+
+
+def spread_points(rng: np.random.Generator, n: int, dim: int, min_gap: float = 0.3) -> np.ndarray:
+    while True:
+        pos = rng.uniform(-2.0, 2.0, size=(n, dim))
+        gaps = np.linalg.norm(pos[:, None] - pos[None], axis=-1) + np.eye(n) * 1e9
+        if gaps.min() > min_gap:
+            return pos
+
+
+def triangulation(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Random points in the plane and their Delaunay triangles (no sliver triangles)."""
+    while True:
+        pos = spread_points(rng, n, 2)
+        tri = Delaunay(pos).simplices
+        sides = np.linalg.norm(pos[tri] - pos[np.roll(tri, 1, axis=1)], axis=-1)
+        u, v = pos[tri[:, 1]] - pos[tri[:, 0]], pos[tri[:, 2]] - pos[tri[:, 0]]
+        area = 0.5 * np.abs(u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0])
+        if np.min(area / sides.max(axis=1) ** 2) > 0.02:
+            return pos, tri
+
+
+def delaunay_edges(tri: np.ndarray) -> list[tuple[int, int]]:
+    edges = {tuple(sorted((int(a), int(b)))) for t in tri for a, b in itertools.combinations(t, 2)}
+    return sorted(edges)
+
+
+def delaunay_angles(tri: np.ndarray) -> list[Angle]:
+    """Two angles of every triangle (each triangle's shape is then fixed up to similarity)."""
+    out = []
+    for a, b, c in tri:
+        out += [Angle(int(a), int(b), int(c)), Angle(int(b), int(a), int(c))]
+    return out
+
+
+# ---------------------------------------------------------------------------- realisation
+def test_paper_printed_distance_targets_cannot_be_realised():
+    """SPEC §4.2 erratum: sides √2/2 with diagonal 2 on B3 is not a configuration of 4 points."""
+    targets = (R2 / 2, R2 / 2, R2 / 2, R2 / 2, 2.0)
+    with pytest.raises(ValueError, match="cannot be realised") as info:
+        Formation(4, 2, [Distance(t, h, d) for (t, h), d in zip(B3, targets, strict=True)])
+    assert "Distance(" in str(info.value), "the message must name the unmet constraints"
+
+
+def test_realisation_meets_targets_without_reference(rng):
+    pos = spread_points(rng, 5, 2)
+    cons = [Distance(i, j) for i, j in itertools.combinations(range(5), 2)]
+    given = Formation.from_shape(pos, cons)
+    found = Formation(5, 2, given.constraints)  # no reference: least squares must find one
+    assert found.max_error(found.reference_positions)[0] < 1e-6
+    gaps = np.linalg.norm(
+        found.reference_positions[:, None] - found.reference_positions[None], axis=-1
+    )
+    np.testing.assert_allclose(gaps, np.linalg.norm(pos[:, None] - pos[None], axis=-1), atol=1e-6)
+
+
+def test_from_shape_fills_spec_targets():
+    pos = np.array([[0.0, 0.0], [3.0, 4.0], [3.0, 0.0]])
+    f = Formation.from_shape(
+        pos, [Displacement(0, 1), Distance(0, 1), Bearing(0, 1), Angle(2, 0, 1), Distance(1, 2)]
+    )
+    disp, dist, bear, ang, _ = f.constraints
+    assert disp.target == pytest.approx((3.0, 4.0))  # z* = q_head − q_tail
+    assert dist.target == pytest.approx(5.0)  # the distance, not its square
+    assert bear.target == pytest.approx((0.6, 0.8))
+    assert ang.target == pytest.approx(np.pi / 2)  # radians
+    np.testing.assert_allclose(f.reference_positions, pos)
+    assert f.max_error(pos)[0] < 1e-12
+
+
+# ---------------------------------------------------------------------------- rigidity
+@pytest.mark.parametrize(
+    ("task", "preset"), [(t, p) for t in TASKS for p in TASKS[t].presets], ids=lambda x: str(x)
+)
+def test_paper_frameworks_are_rigid(task, preset):
+    f = TASKS[task].presets[preset].formation
+    report = f.rigidity()
+    assert report.is_rigid, f"{task}/{preset}: {report}"
+    assert report.rank == report.required_rank
+    assert f.max_error(f.reference_positions)[0] < 1e-6
+
+
+def test_required_ranks_follow_the_invariances():
+    """dN minus the trivial motions (SPEC §5) for each type and for mixes."""
+    expected = {"displacement": 8 - 2, "distance": 8 - 3, "bearing": 8 - 3, "angle": 8 - 4}
+    for task, want in expected.items():
+        assert TASKS[task].presets["paper"].formation.rigidity().required_rank == want, task
+    # heterogeneous = distance + bearing + angle: only translations preserve all of them
+    assert TASKS["heterogeneous"].presets["paper"].formation.rigidity().required_rank == 8 - 2
+    pos3 = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1.0]])
+    edges = list(itertools.combinations(range(4), 2))
+    assert Formation.from_shape(pos3, [Distance(*e) for e in edges]).rigidity().required_rank == 6
+    assert Formation.from_shape(pos3, [Bearing(*e) for e in edges]).rigidity().required_rank == 8
+
+
+def test_four_cycle_of_distances_is_not_rigid():
+    f = Formation.from_shape(
+        SQUARE, [Distance(0, 1), Distance(1, 2), Distance(2, 3), Distance(3, 0)]
+    )
+    report = f.rigidity()
+    assert not report.is_rigid
+    assert report.rank == 4 and report.required_rank == 5
+    with pytest.raises(ValueError, match="unique shape"):
+        f.require_rigid()
+    # the brace (a diagonal) makes it rigid: the check distinguishes the two
+    braced = Formation.from_shape(SQUARE, [*f.constraints, Distance(0, 2)])
+    assert braced.rigidity().is_rigid
+
+
+@pytest.mark.parametrize("kind", ["distance", "bearing", "angle"])
+def test_from_shape_of_random_triangulation_is_rigid(kind, rng):
+    for n in (5, 8, 12):
+        pos, tri = triangulation(rng, n)
+        if kind == "angle":
+            cons = delaunay_angles(tri)
+        else:
+            cls = Distance if kind == "distance" else Bearing
+            cons = [cls(i, j) for i, j in delaunay_edges(tri)]
+        f = Formation.from_shape(pos, cons)
+        report = f.rigidity()
+        assert report.is_rigid, f"{kind}, n={n}: {report}"
+
+
+@pytest.mark.parametrize("kind", ["distance", "bearing"])
+def test_triangle_strip_minus_one_edge_is_not_rigid(kind, rng):
+    """A triangle strip has exactly 2N − 3 edges: removing any one makes it flexible."""
+    n = 7
+    pos = np.column_stack([np.arange(n) * 0.8, np.where(np.arange(n) % 2, 0.7, 0.0)])
+    pos += rng.normal(scale=0.05, size=pos.shape)
+    edges = [(i, i + 1) for i in range(n - 1)] + [(i, i + 2) for i in range(n - 2)]
+    cls = Distance if kind == "distance" else Bearing
+    assert Formation.from_shape(pos, [cls(*e) for e in edges]).rigidity().is_rigid
+    drop = int(rng.integers(len(edges)))
+    flexible = Formation.from_shape(pos, [cls(*e) for k, e in enumerate(edges) if k != drop])
+    assert not flexible.rigidity().is_rigid
+
+
+@pytest.mark.parametrize("kind", ["distance", "bearing"])
+def test_henneberg_framework_in_3d_is_rigid(kind, rng):
+    """3-D: a tetrahedron, then every new agent linked to three earlier ones."""
+    n = 7
+    pos = spread_points(rng, n, 3)
+    edges = list(itertools.combinations(range(4), 2))
+    for k in range(4, n):
+        edges += [(int(j), k) for j in rng.choice(k, size=3, replace=False)]
+    cls = Distance if kind == "distance" else Bearing
+    report = Formation.from_shape(pos, [cls(*e) for e in edges]).rigidity()
+    assert report.is_rigid, report
+    # the last agent flexes when under-linked: a distance needs 3 links in 3-D (each fixes one
+    # coordinate), a bearing 2 (each fixes two); with one link fewer than that it is free
+    keep = 2 if kind == "distance" else 1
+    report = Formation.from_shape(pos, [cls(*e) for e in edges[: len(edges) - 3 + keep]]).rigidity()
+    assert not report.is_rigid, report
+
+
+# ---------------------------------------------------------------------------- validation
+BAD_SPECS = {
+    "index out of range": (4, 2, [Distance(0, 4, 1.0)], "out of range"),
+    "negative index": (4, 2, [Distance(-1, 2, 1.0)], "out of range"),
+    "self edge": (4, 2, [Distance(1, 1, 1.0)], "distinct agents"),
+    "angle self member": (4, 2, [Angle(0, 0, 1, 1.0)], "distinct agents"),
+    "duplicate edge": (4, 2, [Distance(0, 1, 1.0), Distance(0, 1, 1.0)], "duplicate"),
+    "duplicate reversed edge": (
+        4,
+        2,
+        [Bearing(0, 1, (1.0, 0.0)), Bearing(1, 0, (-1.0, 0.0))],
+        "duplicate",
+    ),
+    "duplicate angle": (4, 2, [Angle(0, 1, 2, 1.0), Angle(0, 2, 1, 1.0)], "duplicate"),
+    "non-unit bearing": (4, 2, [Bearing(0, 1, (1.0, 1.0))], "unit vector"),
+    "angle zero": (4, 2, [Angle(0, 1, 2, 0.0)], r"\(0, π\)"),
+    "angle pi": (4, 2, [Angle(0, 1, 2, np.pi)], r"\(0, π\)"),
+    "angle degrees": (4, 2, [Angle(0, 1, 2, 90.0)], r"\(0, π\)"),
+    "angle in 3-D": (4, 3, [Angle(0, 1, 2, 1.0)], "dim=2"),
+    "nan distance": (4, 2, [Distance(0, 1, float("nan"))], "finite"),
+    "inf distance": (4, 2, [Distance(0, 1, float("inf"))], "finite"),
+    "zero distance": (4, 2, [Distance(0, 1, 0.0)], "> 0"),
+    "nan displacement": (4, 2, [Displacement(0, 1, (1.0, float("nan")))], "finite"),
+    "wrong-size displacement": (4, 2, [Displacement(0, 1, (1.0, 0.0, 0.0))], "2 finite numbers"),
+    "nan bearing": (4, 2, [Bearing(0, 1, (float("nan"), 0.0))], "finite"),
+    "nan angle": (4, 2, [Angle(0, 1, 2, float("nan"))], r"\(0, π\)"),
+    "missing target": (4, 2, [Distance(0, 1)], "from_shape"),
+    "no constraints": (4, 2, [], "at least one constraint"),
+    "one agent": (1, 2, [Distance(0, 0, 1.0)], "at least 2 agents"),
+    "dim 1": (4, 1, [Distance(0, 1, 1.0)], "dim must be 2 or 3"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_SPECS), ids=list(BAD_SPECS))
+def test_bad_spec_gets_clear_error(case):
+    n, d, cons, pattern = BAD_SPECS[case]
+    with pytest.raises(ValueError, match=pattern):
+        Formation(n, d, cons)
+
+
+def test_error_message_names_the_offending_constraint():
+    with pytest.raises(ValueError, match=r"Bearing\(2→3"):
+        Formation(4, 2, [Distance(0, 1, 1.0), Bearing(2, 3, (0.5, 0.5))])
+
+
+def test_not_a_constraint_is_a_type_error():
+    with pytest.raises(TypeError, match="Displacement, Distance, Bearing or Angle"):
+        Formation(4, 2, [(0, 1, 1.0)])
+
+
+@pytest.mark.parametrize(
+    ("positions", "pattern"),
+    [
+        (np.zeros(4), "positions must be"),
+        (np.array([[0.0, 0.0], [np.nan, 1.0], [1.0, 1.0]]), "finite"),
+        (np.array([[0.0, 0.0], [0.0, 0.0], [1.0, 1.0]]), "coincide"),
+    ],
+    ids=["1-d", "nan", "coincident"],
+)
+def test_from_shape_bad_positions(positions, pattern):
+    with pytest.raises(ValueError, match=pattern):
+        Formation.from_shape(positions, [Bearing(0, 1), Distance(1, 2)])
+
+
+def test_reference_positions_shape_checked():
+    with pytest.raises(ValueError, match="reference_positions must have shape"):
+        Formation(3, 2, [Distance(0, 1, 1.0)], reference_positions=np.zeros((3, 3)))

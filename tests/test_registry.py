@@ -1,0 +1,88 @@
+"""Registry completeness (as in VMAS): every task module in the package folder is registered,
+every task has a PettingZoo module and a gymnasium id, and the three tables agree."""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+import pathlib
+
+import gymnasium
+
+import formation_envs
+from formation_envs.env import FormationParallelEnv
+
+PACKAGE_DIR = pathlib.Path(formation_envs.__file__).parent
+
+
+def versioned_modules() -> set[str]:
+    return {f"formation_envs.{p.stem}" for p in PACKAGE_DIR.glob("*_v[0-9]*.py")}
+
+
+def test_every_versioned_module_is_a_registered_task():
+    found = versioned_modules()
+    assert found, f"no *_v0.py modules under {PACKAGE_DIR}"
+    registered = set(formation_envs.TASK_MODULES.values())
+    assert found == registered, (
+        f"unregistered modules: {sorted(found - registered)}; "
+        f"registered but missing: {sorted(registered - found)}"
+    )
+
+
+def test_every_task_has_a_module_and_a_gym_id():
+    tasks = set(formation_envs.TASKS)
+    assert set(formation_envs.TASK_MODULES) == tasks
+    gym_tasks = list(formation_envs.GYM_IDS.values())
+    assert sorted(gym_tasks) == sorted(tasks), "each task needs exactly one gymnasium id"
+
+
+def test_gym_ids_are_registered_on_import(gym_id):
+    assert gym_id in gymnasium.registry
+    spec = gymnasium.spec(gym_id)
+    assert spec.kwargs["task"] == formation_envs.GYM_IDS[gym_id]
+    assert gym_id.startswith("formation_envs/") and gym_id.endswith("-v0")
+
+
+def test_gym_make_builds_that_task(gym_id):
+    env = gymnasium.make(gym_id)
+    task = formation_envs.GYM_IDS[gym_id]
+    assert env.unwrapped.config.task.name == task
+    paper = formation_envs.TASKS[task].presets[formation_envs.TASKS[task].default_preset]
+    assert env.unwrapped.config.formation is paper.formation
+
+
+def test_task_module_follows_pettingzoo_convention(task_name, task_module):
+    for name in ("env", "parallel_env", "raw_env"):
+        fn = getattr(task_module, name)
+        assert callable(fn)
+        assert fn.__doc__ and "Description" in fn.__doc__, f"{name} needs the task's doc page"
+    par = task_module.parallel_env()
+    assert isinstance(par, FormationParallelEnv)
+    assert par.unwrapped.config.task.name == task_name
+    assert par.metadata["name"] == f"{task_name}_v0"
+    aec = task_module.env()
+    assert aec.unwrapped.config.task.name == task_name
+    doc = inspect.getdoc(task_module) or ""
+    for section in ("Description", "Version History"):
+        assert section in doc, f"{task_module.__name__} docstring lacks {section}"
+
+
+def test_exports():
+    for name in ("Formation", "Displacement", "Distance", "Bearing", "Angle", "RigidityReport"):
+        assert name in formation_envs.__all__ and hasattr(formation_envs, name)
+
+
+def test_the_five_paper_tasks_exist():
+    five = {"displacement", "distance", "bearing", "angle", "heterogeneous"}
+    assert five <= set(formation_envs.TASKS)
+    for task in five:
+        assert "paper" in formation_envs.TASKS[task].presets
+    presets = formation_envs.TASKS["displacement"].presets
+    assert len(presets["paper"].formation.constraints) == 4  # cyclic ring
+    assert len(presets["paper_line"].formation.constraints) == 3  # acyclic line
+
+
+def test_module_importable_by_name(task_name):
+    mod = importlib.import_module(formation_envs.TASK_MODULES[task_name])
+    assert getattr(formation_envs, f"{task_name}_v0") is mod
+    assert mod.__name__ == f"formation_envs.{task_name}_v0"
