@@ -1,8 +1,8 @@
 """The paper's passivity-based controllers (SPEC §3), acting from local observations only.
 
-For agent i the force is u_i = u^v_i + u^f_i with
+For agent i the force is u_i = u^v_i + u^f_i (eq. (uc)) with
 
-* velocity tracking (internal feedback, eq. (uv) with the sign erratum fixed):
+* velocity tracking (internal feedback, eq. (uv) with the sign erratum fixed, SPEC §3):
   u^v_i = + D^r_i v* − D^t ξ_i, ξ_i = q̇_i − v*;
 * formation (external feedback): u^f = − Σ_groups Jᵀ (e + D J q̇), i.e. per constraint slot of
   agent i, in its own frame (r = q_j − q_i, w = q̇_j − q̇_i, see ``formation_envs.observation``):
@@ -10,7 +10,7 @@ For agent i the force is u_i = u^v_i + u^f_i with
   =============  ========================================================  =========
   type           force on agent i                                          paper eq.
   =============  ========================================================  =========
-  displacement   (r − r*) + D^f w                                          (uc)
+  displacement   (r − r*) + D^f w                                          (uy), (uc)
   distance       r (|r|² − d*² + D^d rᵀw)                                  (cld)
   bearing        P_r/|r| (unit(r) − s* + D^b P_r w/|r|)                    (clb)
   angle, vertex  (g_b + g_c)(e + d^a ė)                                    (cla)
@@ -18,14 +18,16 @@ For agent i the force is u_i = u^v_i + u^f_i with
   =============  ========================================================  =========
 
   with ė = R^a q̇ and g the angle Jacobian blocks of SPEC §2. The printed (cla) lacks the
-  minus sign; this is −∇ of the energy ½e², so H^cl is non-increasing.
+  minus sign (and has a stray '++'); this is −∇ of the energy ½e², so H^cl is non-increasing.
+  A mix of types (eq. (clh), heterogeneous) is the sum of the per-type terms.
 
 Only the agent's own observation vector enters its force, so the controller is distributed.
+All functions are batched over any leading axes: observations ``(..., N, size)``.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -40,8 +42,13 @@ _TINY = 1e-12
 class Gains:
     """Controller gains; the defaults are the paper's Section 5 values (SPEC §4).
 
-    D_t: velocity damping D^t (scalar × I). D_f: displacement damping D^f_j. D_d: distance
-    damping D^d_j. D_b: bearing damping D^b_j (scalar × I). d_a: angle damping d^a_l.
+    Args:
+        D_t: velocity damping D^t_i = D_t · I_d of eq. (uv) (paper: diag(1, 1); for examples
+            2–5 the paper is silent and D^t = I is used, docs/paper_choices.md).
+        D_f: displacement damping D^f_j = D_f · I_d of eq. (vc) (paper: diag(1, 1)).
+        D_d: distance damping D^d_j of eq. (dcd)/(cld) (paper: 1).
+        D_b: bearing damping D^b_j = D_b · I_d of eq. (dcb)/(clb) (paper: diag(1, 1)).
+        d_a: angle damping d^a_l of eq. (dca)/(cla) (paper: 3).
     """
 
     D_t: float = 1.0
@@ -51,9 +58,22 @@ class Gains:
     d_a: float = 3.0
 
     def __post_init__(self) -> None:
-        for name, value in self.__dict__.items():
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if not (isinstance(value, int | float | np.floating | np.integer)) or isinstance(
+                value, bool
+            ):
+                raise ValueError(f"gain {f.name} must be a number, got {value!r}")
             if not (np.isfinite(value) and value >= 0):
-                raise ValueError(f"gain {name} must be finite and ≥ 0, got {value!r}")
+                raise ValueError(f"gain {f.name} must be finite and ≥ 0, got {value!r}")
+
+    def damping(self, kind: str) -> float:
+        """The formation damping of a constraint type: D^f, D^d, D^b or d^a."""
+        table = {"displacement": self.D_f, "distance": self.D_d, "bearing": self.D_b}
+        table["angle"] = self.d_a
+        if kind not in table:
+            raise ValueError(f"unknown constraint type {kind!r}; expected one of {KINDS}")
+        return table[kind]
 
 
 def _dot(a: Array, b: Array) -> Array:
@@ -66,14 +86,20 @@ def _unit_and_norm(x: Array) -> tuple[Array, Array]:
 
 
 def _project(s: Array, x: Array) -> Array:
+    """P_s x = x − s (sᵀx) for unit vectors s."""
     return x - s * _dot(s, x)
 
 
 def formation_force(layout: ObservationLayout, obs: Array, gains: Gains) -> Array:
-    """u^f from observations ``(..., size)``: the sum over the agent's constraint slots."""
+    """u^f_i from observations ``(..., size)`` → ``(..., d)``: the sum over i's constraint slots.
+
+    Per slot: displacement (r − r*) + D^f w (eqs. (uy), (uc)); distance r(e + D^d rᵀw), eq.
+    (cld); bearing P_r/|r| (e + D^b P_r w/|r|), eq. (clb); angle ∓g(e + d^a ė), eq. (cla)
+    with the erratum's minus sign.
+    """
     f = layout.unpack(obs)
     mask, kind = f["mask"], np.argmax(f["kind"], axis=-1)[..., None]
-    target, err = f["target"], f["error"]
+    err = f["error"]
     r1, w1, r2, w2 = f["r1"], f["w1"], f["r2"], f["w2"]
     s1, n1 = _unit_and_norm(r1)
 
@@ -102,49 +128,106 @@ def formation_force(layout: ObservationLayout, obs: Array, gains: Gains) -> Arra
     return np.sum(forces * mask, axis=-2)
 
 
-def velocity_force(layout: ObservationLayout, obs: Array, gains: Gains, friction: Array,
-                   target_velocity: Array) -> Array:
-    """u^v = D^r v* − D^t ξ (eq. (uv), sign erratum fixed); ``friction`` broadcast per agent."""
+def velocity_force(
+    layout: ObservationLayout,
+    obs: Array,
+    gains: Gains,
+    friction: Array,
+    target_velocity: Array,
+    *,
+    printed_sign: bool = False,
+) -> Array:
+    """u^v_i = D^r_i v* − D^t ξ_i (eq. (uv), sign erratum fixed), ``(..., N, d)``.
+
+    ``friction`` is the nominal D^r_i broadcast per agent (``(N,)`` or ``(..., N)``).
+    ``printed_sign=True`` uses the paper's printed −D^r_i v* instead: with D^r ≠ 0 it leaves a
+    steady velocity error ξ = −2 D^r v*/(D^r + D^t) (kept only to demonstrate the erratum).
+    """
     xi = np.asarray(obs)[..., layout.velocity_error]
-    return np.asarray(friction)[..., None] * target_velocity - gains.D_t * xi
+    sign = -1.0 if printed_sign else 1.0
+    return sign * np.asarray(friction)[..., None] * target_velocity - gains.D_t * xi
 
 
 class PassivityController:
     """The paper's controller for an environment: ``actions = controller(observations)``.
 
-    Built with one call, ``PassivityController(env)``; works with any task module's
-    ``parallel_env`` (or a wrapper around one). Agent i's force uses only ``observations[i]``.
+    u_i = u^v_i + u^f_i (eq. (uc)): velocity tracking (uv) plus the formation feedback of every
+    constraint type the formation uses ((uy)/(uc), (cld), (clb), (cla), their sum (clh)). Built
+    with one call, ``PassivityController(env)``; works with any task module's ``parallel_env``
+    (or a wrapper around one). Agent i's force uses only ``observations[i]``.
 
     Args:
-        env: the PettingZoo Parallel env (its nominal friction D^r, v* and layout are read once).
+        env: the PettingZoo Parallel env (its nominal friction D^r, v*, layout and action
+            spaces are read once).
         gains: :class:`Gains` (paper values by default).
-        saturate: bound each force component to the env's action space (documented saturation,
-            off by default; the paper's law is unbounded).
+        saturate: clip each force component to the agent's action space (documented
+            saturation, off by default; the paper's law is unbounded).
+        printed_sign: use the paper's printed −D^r v* in eq. (uv) (wrong; for the erratum demo).
     """
 
-    def __init__(self, env, gains: Gains | None = None, *, saturate: bool = False) -> None:
+    def __init__(
+        self,
+        env,
+        gains: Gains | None = None,
+        *,
+        saturate: bool = False,
+        printed_sign: bool = False,
+    ) -> None:
         base = getattr(env, "unwrapped", env)
         cfg = base.config
         self.layout: ObservationLayout = base.layout
-        self.gains = gains or Gains()
+        self.gains = Gains() if gains is None else gains
+        if not isinstance(self.gains, Gains):
+            raise ValueError(f"gains must be a baselines.Gains, got {type(gains).__name__}")
         self.friction = np.asarray(cfg.friction, dtype=float)  # nominal D^r_i (N,)
         self.target_velocity = np.asarray(cfg.target_velocity, dtype=float)
-        self.max_force = cfg.max_force if saturate else None
+        self.printed_sign = bool(printed_sign)
         self.agents = list(base.possible_agents)
+        self._index = {a: k for k, a in enumerate(self.agents)}
+        self.bounds: tuple[Array, Array] | None = None
+        if saturate:
+            spaces = [base.action_space(a) for a in self.agents]
+            self.bounds = (
+                np.stack([np.asarray(s.low, dtype=float) for s in spaces]),
+                np.stack([np.asarray(s.high, dtype=float) for s in spaces]),
+            )
 
     def batch(self, obs: Array, friction: Array | None = None) -> Array:
-        """Forces for observations shaped ``(..., N, size)`` (any leading batch axes)."""
+        """Forces ``(..., N, d)`` for observations ``(..., N, size)`` (any leading batch axes).
+
+        ``friction`` overrides the nominal D^r_i (shape broadcastable to ``(..., N)``).
+        """
         obs = np.asarray(obs, dtype=float)
+        n = len(self.agents)
+        if obs.ndim < 2 or obs.shape[-2:] != (n, self.layout.size):
+            raise ValueError(
+                f"observations must be shaped (..., {n}, {self.layout.size}), got {obs.shape}"
+            )
         fr = self.friction if friction is None else friction
-        u = velocity_force(self.layout, obs, self.gains, fr, self.target_velocity)
+        u = velocity_force(
+            self.layout, obs, self.gains, fr, self.target_velocity, printed_sign=self.printed_sign
+        )
         u = u + formation_force(self.layout, obs, self.gains)
-        if self.max_force is not None:
-            u = np.clip(u, -self.max_force, self.max_force)
+        if self.bounds is not None:
+            u = np.clip(u, *self.bounds)
         return u
 
     def __call__(self, observations: dict[str, Array]) -> dict[str, Array]:
         names = list(observations)
-        index = [self.agents.index(a) for a in names]
-        obs = np.stack([observations[a] for a in names])
-        u = self.batch(obs, self.friction[index])
+        unknown = [a for a in names if a not in self._index]
+        if unknown:
+            raise ValueError(f"unknown agents {unknown}; this controller drives {self.agents}")
+        index = np.array([self._index[a] for a in names], dtype=np.intp)
+        obs = np.stack([np.asarray(observations[a], dtype=float) for a in names])
+        u = velocity_force(
+            self.layout,
+            obs,
+            self.gains,
+            self.friction[index],
+            self.target_velocity,
+            printed_sign=self.printed_sign,
+        )
+        u = u + formation_force(self.layout, obs, self.gains)
+        if self.bounds is not None:
+            u = np.clip(u, self.bounds[0][index], self.bounds[1][index])
         return {a: u[k].astype(np.float32) for k, a in enumerate(names)}

@@ -1,0 +1,282 @@
+"""Evaluate a policy on formation tasks: K seeded episodes → a mean ± std metrics table.
+
+Usage::
+
+    python -m baselines.evaluate --task distance --preset paper --episodes 10 --seed 0
+    python -m baselines.evaluate --task all --episodes 20 --conditions nominal saturated \\
+        --out results/eval --render episode.gif
+    formation-evaluate ...            # the same, as an installed console script
+
+Episode k of a (task, conditions) pair is ``reset(seed=S + k)``; the metrics are those of
+:mod:`baselines.metrics`. ``--preset random`` (the default) starts from the task's random
+initial distribution; ``--preset paper`` (or ``paper_line`` for displacement) is the paper's
+example. ``--conditions NAME ...`` passes ``conditions=NAME`` to the env constructor (the
+benchmark condition bundles of issue 4). Policies are named by :func:`load_policy`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import math
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from baselines.metrics import (
+    EpisodeMetrics,
+    episode_metrics,
+    markdown_table,
+    metrics_row,
+    summarise,
+    summary_cells,
+    write_csv,
+)
+from baselines.passivity import PassivityController
+from baselines.rollout import Policy, rollout
+from formation_envs.tasks import TASKS
+
+#: Episodes stepped in lockstep per chunk (one batched policy call per step).
+BATCH = 32
+#: At most this many frames in a rendered episode (frames are subsampled evenly).
+MAX_FRAMES = 150
+
+#: Policy name → constructor ``f(env) -> policy``. Extend this table for new policy kinds.
+POLICIES: dict[str, Callable[[Any], Policy]] = {
+    # the paper's controller, clipped to the action space so any condition's bounds hold
+    "baseline": lambda env: PassivityController(env, saturate=True),
+}
+
+
+def load_policy(spec: str, env) -> Policy:
+    """The policy named by ``spec`` for ``env``: a callable obs dict → action dict.
+
+    ``"baseline"``: :class:`~baselines.PassivityController` (paper gains, clipped to the
+    action space). A directory written by ``train.py`` (with ``run.json``): the trained policy,
+    :func:`baselines.rl.load_run_policy`. Other kinds are registered in :data:`POLICIES`.
+    """
+    if spec in POLICIES:
+        return POLICIES[spec](env)
+    from baselines.rl import is_run_dir, load_run_policy  # saved train.py runs (issue 5)
+
+    if is_run_dir(spec):
+        return load_run_policy(spec, env)
+    raise ValueError(
+        f"unknown policy {spec!r}: known policies are {sorted(POLICIES)} "
+        "or a run directory written by train.py (containing run.json)"
+    )
+
+
+def make_env(task: str, preset: str | None, conditions: Any = None, **kwargs: Any):
+    """``formation_envs.<task>_v0.parallel_env(preset=..., [conditions=...], **kwargs)``.
+
+    ``conditions``: a benchmark name (or anything the envs' ``conditions=`` accepts); ``None``
+    passes nothing.
+    """
+    if task not in TASKS:
+        raise ValueError(f"unknown task {task!r}; choose from {sorted(TASKS)} or 'all'")
+    module = importlib.import_module(f"formation_envs.{task}_v0")
+    if conditions is not None:
+        kwargs["conditions"] = conditions
+    try:
+        return module.parallel_env(preset=preset, **kwargs)
+    except TypeError as exc:
+        if conditions is not None and "conditions" in str(exc):
+            raise ValueError(
+                f"--conditions {conditions!r}: this version of formation_envs has no "
+                "conditions= option on its environments yet (benchmark conditions, issue 4)"
+            ) from exc
+        raise
+
+
+def evaluate(
+    task: str,
+    preset: str | None,
+    *,
+    episodes: int,
+    seed: int,
+    policy: str = "baseline",
+    conditions: str | None = None,
+    env_kwargs: dict[str, Any] | None = None,
+    progress: Any = None,
+) -> list[EpisodeMetrics]:
+    """Metrics of ``episodes`` seeded episodes (seeds ``seed`` … ``seed + episodes − 1``)."""
+    if int(episodes) != episodes or episodes < 1:
+        raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
+    kwargs = dict(env_kwargs or {})
+    envs = [make_env(task, preset, conditions, **kwargs) for _ in range(min(episodes, BATCH))]
+    pol = load_policy(policy, envs[0])
+    out: list[EpisodeMetrics] = []
+    for start in range(0, episodes, BATCH):
+        seeds = list(range(seed + start, seed + min(start + BATCH, episodes)))
+        traces = rollout(envs[: len(seeds)], pol, seeds, progress=progress)
+        out.extend(episode_metrics(t) for t in traces)
+    for env in envs:
+        env.close()
+    return out
+
+
+def render_episode(
+    path: Path,
+    task: str,
+    preset: str | None,
+    *,
+    seed: int,
+    policy: str,
+    conditions: str | None = None,
+    env_kwargs: dict[str, Any] | None = None,
+) -> int:
+    """Write one episode as an animated GIF (or MP4 with imageio-ffmpeg); returns frame count."""
+    import imageio.v3 as iio
+
+    path = Path(path)
+    if path.suffix.lower() not in (".gif", ".mp4"):
+        raise ValueError(f"--render must name a .gif or .mp4 file, got {str(path)!r}")
+    if path.suffix.lower() == ".mp4":
+        try:
+            importlib.import_module("imageio_ffmpeg")
+        except ImportError as exc:
+            raise ValueError(
+                "writing .mp4 needs imageio-ffmpeg: pip install imageio-ffmpeg; or render to a .gif"
+            ) from exc
+    env = make_env(task, preset, conditions, render_mode="rgb_array", **dict(env_kwargs or {}))
+    pol = load_policy(policy, env)
+    stride = max(1, math.ceil(env.unwrapped.config.max_steps / MAX_FRAMES))
+    obs, _ = env.reset(seed=seed)
+    frames, k = [env.render()], 0
+    while env.agents:
+        obs, *_ = env.step(pol(obs))
+        k += 1
+        if k % stride == 0 or not env.agents:
+            frames.append(env.render())
+    env.close()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    frame_ms = 1000.0 * stride * env.unwrapped.config.dt
+    if path.suffix.lower() == ".gif":
+        iio.imwrite(path, np.stack(frames), duration=max(frame_ms, 20.0), loop=0)
+    else:
+        iio.imwrite(path, np.stack(frames), fps=1000.0 / frame_ms)
+    return len(frames)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m baselines.evaluate",
+        description="Run a policy for K seeded episodes per task/condition; print mean ± std.",
+    )
+    p.add_argument(
+        "--task",
+        nargs="+",
+        default=["all"],
+        help=f"task names ({', '.join(TASKS)}) or 'all' (default)",
+    )
+    p.add_argument(
+        "--preset",
+        default="random",
+        help="'random' (default: random starts), 'paper', or another task preset",
+    )
+    p.add_argument("--episodes", type=int, default=10, help="episodes per task/condition")
+    p.add_argument("--seed", type=int, default=0, help="episode k uses reset(seed=SEED + k)")
+    p.add_argument("--policy", default="baseline", help=f"one of {sorted(POLICIES)}")
+    p.add_argument(
+        "--conditions",
+        nargs="+",
+        default=None,
+        help="benchmark condition names passed as conditions= (default: none given)",
+    )
+    p.add_argument("--dt", type=float, default=None, help="control period (default: env's)")
+    p.add_argument("--max-steps", type=int, default=None, help="episode length in steps")
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="directory for evaluation.md, evaluation.csv and episodes.csv",
+    )
+    p.add_argument(
+        "--render",
+        type=Path,
+        default=None,
+        help="write one episode (first task/condition, seed SEED) as .gif/.mp4",
+    )
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """CLI entry point (``formation-evaluate``)."""
+    from tqdm import tqdm
+
+    args = _parser().parse_args(argv)
+    tasks = list(TASKS) if args.task == ["all"] else list(args.task)
+    unknown = [t for t in tasks if t not in TASKS]
+    if unknown:
+        raise SystemExit(f"error: unknown task(s) {unknown}; choose from {sorted(TASKS)} or all")
+    preset = None if args.preset == "random" else args.preset
+    env_kwargs = {
+        k: v for k, v in (("dt", args.dt), ("max_steps", args.max_steps)) if v is not None
+    }
+    conditions: list[str | None] = args.conditions or [None]
+    groups = [(t, c) for t in tasks for c in conditions]
+
+    try:
+        steps = []  # progress total: max_steps per episode chunk of each group
+        for t, c in groups:
+            cfg = make_env(t, preset, c, **env_kwargs).unwrapped.config
+            steps.append(cfg.max_steps * math.ceil(args.episodes / BATCH))
+        load_policy(args.policy, make_env(tasks[0], preset, conditions[0], **env_kwargs))
+    except ValueError as exc:
+        raise SystemExit(f"error: {exc}") from exc
+
+    rows, csv_rows, episode_rows = [], [], []
+    with tqdm(total=sum(steps), unit="step", file=sys.stderr, disable=args.no_progress) as bar:
+        for t, c in groups:
+            bar.set_description(f"{t}/{c or 'default'}")
+            ms = evaluate(
+                t,
+                preset,
+                episodes=args.episodes,
+                seed=args.seed,
+                policy=args.policy,
+                conditions=c,
+                env_kwargs=env_kwargs,
+                progress=bar,
+            )
+            ident = {
+                "task": t,
+                "preset": args.preset,
+                "conditions": c or "default",
+                "policy": args.policy,
+            }
+            summary = summarise(ms)
+            rows.append({**ident, **summary_cells(summary)})
+            csv_rows.append({**ident, **summary})
+            episode_rows += [
+                {**ident, "seed": args.seed + k, **metrics_row(m)} for k, m in enumerate(ms)
+            ]
+    table = markdown_table(rows)
+    print(table, end="")
+    if args.out is not None:
+        args.out.mkdir(parents=True, exist_ok=True)
+        command = "python -m baselines.evaluate " + " ".join(sys.argv[1:] if argv is None else argv)
+        (args.out / "evaluation.md").write_text(f"Generated by `{command}`\n\n{table}")
+        write_csv(args.out / "evaluation.csv", csv_rows)
+        write_csv(args.out / "episodes.csv", episode_rows)
+    if args.render is not None:
+        n = render_episode(
+            args.render,
+            tasks[0],
+            preset,
+            seed=args.seed,
+            policy=args.policy,
+            conditions=conditions[0],
+            env_kwargs=env_kwargs,
+        )
+        print(f"wrote {args.render} ({n} frames)", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
