@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
+from formation_envs.conditions import UNSET, Conditions, check_conditions, resolve_conditions
 from formation_envs.formation import _INVARIANCE, Formation, closest_pair
 from formation_envs.tasks import TASKS, Task
 
@@ -24,7 +26,13 @@ DEFAULT_START_NOISE = 0.3
 
 @dataclass(frozen=True, eq=False)
 class EnvConfig:
-    """Everything that defines an episode distribution. Arrays are per agent (N,) or (N, d)."""
+    """Everything that defines an episode distribution. Arrays are per agent (N,) or (N, d).
+
+    ``masses``/``friction`` are the *nominal* m̄_i, D̄^r_i that controllers are told; under model
+    mismatch the plant's own values are drawn per episode (``engine.sim.masses``).
+    ``max_force`` is the action-space bound (the actuator limit L when ``conditions.force_limit``
+    is set). ``conditions``: the resolved :class:`~formation_envs.conditions.Conditions`.
+    """
 
     task: Task
     preset: str | None
@@ -39,6 +47,7 @@ class EnvConfig:
     max_force: float
     start_noise: float
     effort_weight: float
+    conditions: Conditions = field(default_factory=Conditions)
 
     @property
     def n_agents(self) -> int:
@@ -96,8 +105,24 @@ def make_config(
     start_noise: float = DEFAULT_START_NOISE,
     effort_weight: float = 0.01,
     allow_flexible: bool = False,
+    conditions: str | Conditions | dict[str, Any] | None = None,
+    force_limit: Any = UNSET,
+    force_limit_kind: Any = UNSET,
+    mass_range: Any = UNSET,
+    friction_range: Any = UNSET,
+    obs_noise_std: Any = UNSET,
+    wind: Any = UNSET,
+    gust_std: Any = UNSET,
+    gust_tau: Any = UNSET,
+    delay_steps: Any = UNSET,
+    failure: Any = UNSET,
 ) -> EnvConfig:
-    """Resolve the env's keyword arguments into a validated :class:`EnvConfig`."""
+    """Resolve the env's keyword arguments into a validated :class:`EnvConfig`.
+
+    ``conditions`` (a :data:`~formation_envs.conditions.BENCHMARK_CONDITIONS` name, a
+    :class:`~formation_envs.conditions.Conditions` or a dict) sets the realistic conditions;
+    each individual option keyword (``force_limit=`` … ``failure=``) overrides its field.
+    """
     task = TASKS[task_name]
     if preset is not None and preset not in task.presets:
         raise ValueError(
@@ -116,9 +141,7 @@ def make_config(
     if not formation.rigidity().is_rigid:
         if not allow_flexible:
             formation.require_rigid(f"the {task_name} task")
-        warnings.warn(
-            f"formation is {formation.rigidity()}: its shape is not unique", stacklevel=3
-        )
+        warnings.warn(f"formation is {formation.rigidity()}: its shape is not unique", stacklevel=3)
     n, d = formation.n_agents, formation.dim
 
     for name, val in (("dt", dt), ("collision_radius", collision_radius), ("max_force", max_force)):
@@ -135,8 +158,40 @@ def make_config(
 
     v = example.target_velocity if target_velocity is None else target_velocity
     v = np.asarray(v, dtype=float)
+    if target_velocity is None and v.shape[0] < d:  # custom 3-D formation: the preset's v*, z = 0
+        v = np.concatenate([v, np.zeros(d - v.shape[0])])
     if v.shape != (d,) or not np.all(np.isfinite(v)):
         raise ValueError(f"target_velocity must be {d} finite numbers, got {v!r}")
+
+    cond = resolve_conditions(
+        conditions,
+        force_limit=force_limit,
+        force_limit_kind=force_limit_kind,
+        mass_range=mass_range,
+        friction_range=friction_range,
+        obs_noise_std=obs_noise_std,
+        wind=wind,
+        gust_std=gust_std,
+        gust_tau=gust_tau,
+        delay_steps=delay_steps,
+        failure=failure,
+    )
+    nominal_friction = _per_agent("friction", friction, n, 0.0, positive=False)
+    check_conditions(
+        cond,
+        n_agents=n,
+        dim=d,
+        max_steps=int(max_steps),
+        dt=float(dt),
+        nominal_friction=nominal_friction,
+    )
+    if cond.saturates:
+        if cond.force_limit > max_force:
+            raise ValueError(
+                f"force_limit {cond.force_limit:g} exceeds max_force {max_force:g}: the actuator "
+                "limit becomes the action-space bound, so it must not be larger"
+            )
+        max_force = cond.force_limit
 
     if initial_positions is None and preset is not None and formation is example.formation:
         initial_positions = example.initial_positions
@@ -151,13 +206,14 @@ def make_config(
         initial_positions=initial_positions,
         target_velocity=v,
         masses=_per_agent("masses", masses, n, 1.0, positive=True),
-        friction=_per_agent("friction", friction, n, 0.0, positive=False),
+        friction=nominal_friction,
         dt=float(dt),
         max_steps=int(max_steps),
         collision_radius=float(collision_radius),
         max_force=float(max_force),
         start_noise=float(start_noise),
         effort_weight=float(effort_weight),
+        conditions=cond,
     )
 
 
@@ -186,7 +242,8 @@ def sample_start(config: EnvConfig, rng: np.random.Generator) -> Array:
     ref = f.reference_positions
     scale = float(np.mean(np.linalg.norm(ref[j] - ref[i], axis=1)))
     for _ in range(1000):
-        pos = random_placement(f, rng) + rng.normal(scale=config.start_noise * scale, size=ref.shape)
+        placed = random_placement(f, rng)  # draw order: placement, then offsets
+        pos = placed + rng.normal(scale=config.start_noise * scale, size=ref.shape)
         if closest_pair(pos)[0] > 4 * config.collision_radius:
             return pos
     raise RuntimeError("could not sample a start without near-collisions; lower start_noise")

@@ -2,7 +2,9 @@
 
 Every environment form (PettingZoo Parallel, gymnasium centralised, the vector envs) is a thin
 API over an :class:`Engine`; the single environments use B = 1, so the physics and the episode
-rules are written once.
+rules are written once. The realistic conditions (``config.conditions``, saturation, mismatch,
+noise, disturbances, delay, failure; :mod:`formation_envs.conditions`) live here too, batched,
+so every form gets them; with all of them off the engine runs exactly the nominal code path.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import numpy as np
 
 from formation_envs.config import EnvConfig, check_positions, sample_start
 from formation_envs.core import FormationSim
+from formation_envs.perturbations import Perturbations
 
 Array = np.ndarray
 
@@ -43,6 +46,12 @@ class Engine:
     Args:
         config: the validated :class:`~formation_envs.config.EnvConfig`.
         num_envs: B.
+
+    Besides the state in ``sim`` (``sim.masses``/``sim.friction`` are the *true* plant values,
+    which differ from ``config.masses``/``config.friction`` under model mismatch), the engine
+    keeps per copy: ``applied_force`` (B, N, d) of the last step (after saturation and failure,
+    without disturbances), ``saturated`` (B, N), ``alive`` (B, N) and ``perturb`` (the
+    :class:`~formation_envs.perturbations.Perturbations`, ``None`` when every condition is off).
     """
 
     def __init__(self, config: EnvConfig, num_envs: int = 1) -> None:
@@ -63,6 +72,10 @@ class Engine:
         self.steps = np.zeros(b, dtype=np.int64)
         self.last_obs = np.zeros((b, n, self.layout.size), dtype=np.float32)
         self.last_force = np.zeros((b, n, d))
+        self.applied_force = np.zeros((b, n, d))
+        self.saturated = np.zeros((b, n), dtype=bool)
+        cond = config.conditions
+        self.perturb = None if cond.is_nominal else Perturbations(config, self.sim.obs_builder, b)
 
     # ------------------------------------------------------------------ reset
     def seed(self, seed: int | None, index: int) -> None:
@@ -89,15 +102,32 @@ class Engine:
         self.sim.qdot[idx] = 0.0
         self.steps[idx] = 0
         self.last_force[idx] = 0.0
-        obs = self.sim.observations().astype(np.float32)
-        self.last_obs[idx] = obs[idx]
-        return obs[idx]
+        self.applied_force[idx] = 0.0
+        self.saturated[idx] = False
+        if self.perturb is None:  # only the reset copies' observations (H4: O(len(idx)))
+            obs = self.sim.observations(np.float32, index=idx)
+        else:
+            self.perturb.reset(idx, self.rngs, self.sim)
+            obs = self.perturb.observe(self.sim, self.steps).astype(np.float32)[idx]
+        # copy, never write in place: observations returned by step() are views of last_obs
+        self.last_obs = self.last_obs.copy()
+        self.last_obs[idx] = obs
+        return obs
+
+    @property
+    def alive(self) -> np.ndarray:
+        """(B, N) bool: agents that have not failed (all True without a failure condition)."""
+        if self.perturb is None or not self.config.conditions.fails:
+            return np.ones((self.num_envs, self.config.n_agents), dtype=bool)
+        return ~self.perturb.failed(self.steps)
 
     # ------------------------------------------------------------------ step
     def check_force(self, force: Array) -> Array:
         """Validate a batched force (B, N, d): shape, finiteness, action-space bounds."""
         cfg = self.config
-        force = np.asarray(force, dtype=float)
+        # a copy: the engine keeps it (last_force) and zeroes rows of it on reset, which must
+        # never write into the caller's action array
+        force = np.array(force, dtype=float)
         shape = (self.num_envs, cfg.n_agents, cfg.dim)
         if force.shape != shape:
             raise ValueError(f"force must have shape {shape}, got {force.shape}")
@@ -119,20 +149,32 @@ class Engine:
         cfg = self.config
         force = self.check_force(force)
         q_prev, qdot_prev = self.sim.q, self.sim.qdot
-        self.sim.step(force)
+        pert = self.perturb
+        if pert is None:
+            applied = force
+            self.sim.step(force)
+        else:  # actuators (saturation, failure), then the plant with the disturbance
+            applied, self.saturated = pert.actuate(force, self.steps)
+            cond = self.config.conditions
+            self.sim.step(applied + pert.disturbance if cond.disturbed else applied)
         self.steps += 1
         self.last_force = force
-        effort = np.einsum("bni,bni->b", force, force)
+        self.applied_force = applied
+        effort = np.einsum("bni,bni->b", applied, applied)
         finite = self.sim.is_finite()
         if not finite.all():  # freeze broken copies at their last finite state: no NaN leaks
             self.sim.q[~finite] = q_prev[~finite]
             self.sim.qdot[~finite] = qdot_prev[~finite]
+        if pert is not None:
+            pert.advance(self.sim, self.rngs)
         infos = self.infos(effort)
         finite &= np.isfinite(infos["hamiltonian"])
+        with np.errstate(over="ignore"):  # a finite float64 state can overflow float32
+            obs = self.observations()  # with conditions: delayed, noisy, failure-masked
+        finite &= np.all(np.isfinite(obs), axis=(1, 2))
         rewards = np.where(
             finite, -cfg.dt * (infos["hamiltonian"] + cfg.effort_weight * effort), 0.0
         )
-        obs = self.sim.observations().astype(np.float32)
         obs[~finite] = self.last_obs[~finite]
         self.last_obs = obs
         terminated = (infos["min_constraint_distance"] < cfg.collision_radius) | ~finite
@@ -142,7 +184,7 @@ class Engine:
     def infos(self, effort: Array | None = None) -> dict[str, Array]:
         """The info quantities of every copy, each ``(B,)``."""
         sim = self.sim
-        return {
+        out = {
             "hamiltonian": sim.hamiltonian(),
             "formation_error": sim.formation_error(),
             "velocity_error": sim.velocity_error(),
@@ -150,6 +192,12 @@ class Engine:
             "min_constraint_distance": sim.min_constraint_distance(),
             "control_effort": np.zeros(self.num_envs) if effort is None else effort,
         }
+        if self.perturb is not None:  # failure-aware values, plus the conditions' own keys
+            self.perturb.update_infos(out, sim, self.steps, self.saturated)
+        return out
 
     def observations(self) -> Array:
-        return self.sim.observations().astype(np.float32)
+        """What the agents observe now, ``(B, N, obs_size)`` float32 (noise: the last draw)."""
+        if self.perturb is None:
+            return self.sim.observations(np.float32)  # built in float32 directly (H4)
+        return self.perturb.observe(self.sim, self.steps).astype(np.float32)

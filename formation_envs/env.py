@@ -63,6 +63,25 @@ COMMON_DOC = """
     (default: the paper example's horizon / dt), ``render_mode`` (``"human"``, ``"rgb_array"``),
     ``collision_radius``, ``max_force`` (default 100 N), ``start_noise`` (default 0.3),
     ``effort_weight`` (default 0.01).
+
+    **Realistic conditions** (all off by default; docs/conditions.md,
+    :mod:`formation_envs.conditions`). ``conditions`` = a benchmark name (``"nominal"``,
+    ``"saturated"``, ``"mismatch"``, ``"noisy"``, ``"windy"``, ``"delayed"``, ``"failure"``,
+    ``"hard"``), a ``Conditions`` or a dict; individual keywords override its fields:
+    ``force_limit`` L (N) with ``force_limit_kind`` ``"norm"`` (|u_i| ≤ L, default) or ``"box"``
+    — the action space becomes [−L, L]^d and the actuator applies the saturated force;
+    ``mass_range`` (factors) and ``friction_range`` (offsets) of the plant's m_i, D^r_i drawn per
+    episode (``config.masses/friction`` stay nominal; the plant's are ``env.unwrapped.sim``);
+    ``obs_noise_std`` (Gaussian noise on the relative measurements and ξ_i, not the state);
+    ``wind`` (constant force, N), ``gust_std``/``gust_tau`` (Ornstein–Uhlenbeck gusts per agent);
+    ``delay_steps`` (age of the relative measurements in control steps); ``failure`` =
+    dict(agent=, time=, mode="inert" | "removed"): one agent stops applying force and its
+    constraints drop out; a removed agent is terminated and leaves ``env.agents``, an inert one
+    stays (its actions are ignored). The resolved options: ``env.unwrapped.config.conditions``.
+    Extra info keys when on: ``saturation`` (fraction of agents at the limit), per agent
+    ``applied_force`` and ``saturated``; ``failed_agent`` (−1 before the failure) and per agent
+    ``failed``. After a failure H^cl, the errors and ``min_constraint_distance`` count only the
+    remaining constraints and agents.
 """
 
 
@@ -137,6 +156,8 @@ class FormationParallelEnv(ParallelEnv):
             warnings.warn(f"ignoring unknown reset options {sorted(unknown)}", stacklevel=2)
         obs = self.engine.reset(initial_positions=options.get("initial_positions"))[0]
         self.agents = list(self.possible_agents)
+        if self._removes:  # a failure at t = 0 removes the agent before the episode starts
+            self.agents = self._alive_agents()
         infos = self._infos(self.engine.infos())
         if self.render_mode == "human":
             self.render()
@@ -154,6 +175,12 @@ class FormationParallelEnv(ParallelEnv):
         infos = self._infos(result.infos)
         if result.terminated[0] or result.truncated[0]:
             self.agents = []
+        elif self._removes:  # a removed agent is terminated in the step it fails, then leaves
+            alive = set(self._alive_agents())
+            for a in self.agents:
+                if a not in alive:
+                    terms[a] = True
+            self.agents = [a for a in self.agents if a in alive]
         if self.render_mode == "human":
             self.render()
         return obs, rewards, terms, truncs, infos
@@ -189,7 +216,9 @@ class FormationParallelEnv(ParallelEnv):
         missing = [a for a in self.agents if a not in actions]
         extra = [a for a in actions if a not in self.agents]
         if missing or extra:
-            raise ValueError(f"actions must name every live agent: missing {missing}, extra {extra}")
+            raise ValueError(
+                f"actions must name every live agent: missing {missing}, extra {extra}"
+            )
         force = np.zeros((cfg.n_agents, cfg.dim))
         for a in self.agents:  # dict → array: O(N) bookkeeping, not physics
             u = np.asarray(actions[a], dtype=float)
@@ -198,12 +227,32 @@ class FormationParallelEnv(ParallelEnv):
             force[self.agent_index[a]] = u
         return force
 
+    @property
+    def _removes(self) -> bool:
+        f = self.config.conditions.failure
+        return f is not None and f.mode == "removed"
+
+    def _alive_agents(self) -> list[str]:
+        alive = self.engine.alive[0]
+        return [a for a in self.possible_agents if alive[self.agent_index[a]]]
+
     def _per_agent(self, obs: Array) -> dict[str, Array]:
         return {a: obs[self.agent_index[a]] for a in self.agents}
 
     def _infos(self, infos: dict[str, Array]) -> dict[str, dict]:
         info = {k: float(v[0]) for k, v in infos.items()}
-        return {a: dict(info) for a in self.agents}
+        out = {a: dict(info) for a in self.agents}
+        cond = self.config.conditions
+        if cond.saturates or cond.fails:  # per-agent actuator and failure state
+            eng = self.engine
+            alive = eng.alive[0]
+            for a in self.agents:  # dict bookkeeping, O(N)
+                i = self.agent_index[a]
+                out[a]["applied_force"] = eng.applied_force[0, i].copy()
+                out[a]["saturated"] = bool(eng.saturated[0, i])
+                if cond.fails:
+                    out[a]["failed"] = not bool(alive[i])
+        return out
 
 
 def make_env_fns(task: str, doc: str):

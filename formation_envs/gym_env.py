@@ -7,6 +7,12 @@ Observation: the agents' local observations stacked in agent order and flattened
 ``(N · obs_size,)``. Action: the agents' forces stacked and flattened, ``(N · d,)``, same bounds.
 Reward, termination, truncation (at ``max_steps``, handled by the env itself) and info keys are
 those of the PettingZoo form.
+
+Realistic conditions (``conditions=``, ``force_limit=`` …, docs/conditions.md) act inside the
+shared engine, as in the PettingZoo form. The action keeps its fixed size N · d: after an agent
+fails, its entries are still validated against the action space but ignored (it applies no
+force), and a removed agent's block of the observation is zeros. With saturation or a failure,
+the info also holds ``applied_force`` (N, d) and ``alive`` (N,).
 """
 
 from __future__ import annotations
@@ -100,6 +106,10 @@ class FormationGymEnv(gym.Env):
             self._renderer.close()
             self._renderer = None
 
-    @staticmethod
-    def _info(infos: dict[str, Array]) -> dict[str, float]:
-        return {k: float(v[0]) for k, v in infos.items()}
+    def _info(self, infos: dict[str, Array]) -> dict[str, Any]:
+        out: dict[str, Any] = {k: float(v[0]) for k, v in infos.items()}
+        cond = self.config.conditions
+        if cond.saturates or cond.fails:
+            out["applied_force"] = self.engine.applied_force[0].copy()
+            out["alive"] = self.engine.alive[0].copy()
+        return out

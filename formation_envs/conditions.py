@@ -1,0 +1,357 @@
+"""Realistic conditions: actuator saturation, model mismatch, sensor noise, disturbances, delay
+and agent failure (docs/conditions.md). All off by default; the nominal env is unchanged.
+
+:class:`Conditions` is the frozen, validated specification (one per env, on
+``env.unwrapped.config.conditions``); :data:`BENCHMARK_CONDITIONS` names the fixed bundles used by
+every comparison. Their batched runtime (:mod:`formation_envs.perturbations`) lives inside the
+:class:`~formation_envs.engine.Engine`, so every env form gets them.
+
+Per agent i, with the commanded force u_i (the action) and the plant of SPEC §1:
+
+* **saturation** ``force_limit`` L: applied force ũ_i = u_i · min(1, L/|u_i|) (``"norm"``) or
+  clip(u_i, −L, L) (``"box"``); the action space becomes [−L, L]^d;
+* **mismatch**: the plant's m_i = m̄_i · U(mass_range), D^r_i = D̄^r_i + U(friction_range), drawn
+  per episode, while ``config.masses``/``config.friction`` keep the nominal m̄, D̄^r;
+* **disturbance** f_i = wind + g_i, with an Ornstein–Uhlenbeck gust per agent,
+  g(t+dt) = e^{−dt/τ} g(t) + σ √(1 − e^{−2dt/τ}) n, n ~ N(0, I), stationary std σ = ``gust_std``;
+  the plant sees ũ_i + f_i, held over the control period (exact ZOH);
+* **noise**: every relative measurement q_j − q_i, q̇_j − q̇_i an agent takes (once per ordered
+  pair and step, shared by the slots that use it) and its own ξ_i get N(0, σ²) added,
+  σ = ``obs_noise_std``; the slot errors are computed from the noisy measurements;
+* **delay** k = ``delay_steps``: relative measurements come from the state k control steps ago
+  (before the episode the agents held their start state); the own velocity error is current;
+* **failure**: from control step k_f = ⌈t_f/dt⌉ one agent applies no force (a ballistic point
+  mass); every constraint it belongs to drops out of the observations, H^cl and the errors.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, fields, replace
+from typing import Any
+
+import numpy as np
+
+Array = np.ndarray
+
+FORCE_LIMIT_KINDS: tuple[str, ...] = ("norm", "box")
+FAILURE_MODES: tuple[str, ...] = ("inert", "removed")
+#: A random failure time is uniform in this fraction of the episode duration max_steps · dt.
+FAILURE_WINDOW: tuple[float, float] = (0.25, 0.5)
+
+
+class _Unset:
+    """Marker for "keyword not given" (``None`` means "off" for some options)."""
+
+    _instance: _Unset | None = None
+
+    def __new__(cls) -> _Unset:
+        if cls._instance is None:
+            cls._instance = super().__new__(cls)
+        return cls._instance
+
+    def __repr__(self) -> str:
+        return "UNSET"
+
+
+UNSET: Any = _Unset()
+
+
+def _number(name: str, value: Any, *, low: float = 0.0, strict: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+        raise ValueError(f"{name} must be a number, got {value!r}")
+    x = float(value)
+    if not math.isfinite(x) or x < low or (strict and x == low):
+        sign = ">" if strict else "≥"
+        raise ValueError(f"{name} must be a finite number {sign} {low}, got {value!r}")
+    return x
+
+
+def _range(name: str, value: Any, *, positive: bool) -> tuple[float, float] | None:
+    if value is None:
+        return None
+    try:
+        lo, hi = (float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a pair (low, high) of numbers, got {value!r}") from None
+    if not (math.isfinite(lo) and math.isfinite(hi)) or lo > hi:
+        raise ValueError(f"{name} must be finite with low ≤ high, got {value!r}")
+    if positive and lo <= 0:
+        raise ValueError(f"{name} are mass factors and must be > 0, got {value!r}")
+    return (lo, hi)
+
+
+@dataclass(frozen=True)
+class Failure:
+    """One agent fails during each episode.
+
+    Args:
+        agent: the failing agent's index, or ``None`` for one drawn uniformly per episode.
+        time: failure time t_f in seconds (≥ 0; 0 = from the start), or ``None`` for one drawn
+            uniformly in :data:`FAILURE_WINDOW` × the episode duration.
+        mode: ``"inert"`` (stays an agent whose actions are ignored) or ``"removed"`` (leaves
+            the PettingZoo ``env.agents``; its observation becomes zeros; no longer an obstacle
+            in ``min_distance``). In both modes its body moves on ballistically.
+    """
+
+    agent: int | None = None
+    time: float | None = None
+    mode: str = "inert"
+
+    def __post_init__(self) -> None:
+        if self.agent is not None and (
+            isinstance(self.agent, bool)
+            or not isinstance(self.agent, int | np.integer)
+            or self.agent < 0
+        ):
+            raise ValueError(
+                f"failure agent must be an agent index ≥ 0 or None, got {self.agent!r}"
+            )
+        if self.agent is not None:
+            object.__setattr__(self, "agent", int(self.agent))
+        if self.time is not None:
+            object.__setattr__(self, "time", _number("failure time", self.time))
+        if self.mode not in FAILURE_MODES:
+            raise ValueError(f"failure mode must be one of {FAILURE_MODES}, got {self.mode!r}")
+
+    @classmethod
+    def parse(cls, value: Failure | Mapping[str, Any] | None) -> Failure | None:
+        """A :class:`Failure` from itself, ``None``, or a dict with keys agent/time/mode."""
+        if value is None or isinstance(value, Failure):
+            return value
+        if not isinstance(value, Mapping):
+            raise ValueError(
+                f"failure must be None, a Failure or a dict(agent=, time=, mode=), got {value!r}"
+            )
+        unknown = set(value) - {f.name for f in fields(cls)}
+        if unknown:
+            raise ValueError(f"unknown failure keys {sorted(unknown)}; allowed: agent, time, mode")
+        return cls(**value)
+
+
+@dataclass(frozen=True)
+class Conditions:
+    """Realistic conditions of an env (all off by default; see the module docstring).
+
+    Args:
+        force_limit: actuator bound L (N) or ``None``; becomes the action-space bound.
+        force_limit_kind: ``"norm"`` (|ũ_i| ≤ L) or ``"box"`` (|ũ_ij| ≤ L per component).
+        mass_range: (lo, hi) factors: plant m_i = m̄_i · U(lo, hi) per episode and agent.
+        friction_range: (lo, hi) offsets: plant D^r_i = D̄^r_i + U(lo, hi) per episode and agent.
+        obs_noise_std: σ of the Gaussian noise on relative measurements and own ξ_i (m, m/s).
+        wind: constant force (N) on every agent, d numbers (a 2-vector in 3-D is horizontal).
+        gust_std: stationary std σ (N) of each agent's Ornstein–Uhlenbeck gust force.
+        gust_tau: gust correlation time τ (s).
+        delay_steps: k, age in control steps of the relative measurements.
+        failure: ``None``, a :class:`Failure`, or a dict(agent=, time=, mode=).
+    """
+
+    force_limit: float | None = None
+    force_limit_kind: str = "norm"
+    mass_range: tuple[float, float] | None = None
+    friction_range: tuple[float, float] | None = None
+    obs_noise_std: float = 0.0
+    wind: tuple[float, ...] | None = None
+    gust_std: float = 0.0
+    gust_tau: float = 1.0
+    delay_steps: int = 0
+    failure: Failure | None = None
+
+    def __post_init__(self) -> None:
+        set_ = object.__setattr__
+        if self.force_limit is not None:
+            set_(self, "force_limit", _number("force_limit", self.force_limit, strict=True))
+        if self.force_limit_kind not in FORCE_LIMIT_KINDS:
+            raise ValueError(
+                f"force_limit_kind must be one of {FORCE_LIMIT_KINDS}, "
+                f"got {self.force_limit_kind!r}"
+            )
+        set_(self, "mass_range", _range("mass_range", self.mass_range, positive=True))
+        set_(self, "friction_range", _range("friction_range", self.friction_range, positive=False))
+        set_(self, "obs_noise_std", _number("obs_noise_std", self.obs_noise_std))
+        set_(self, "gust_std", _number("gust_std", self.gust_std))
+        set_(self, "gust_tau", _number("gust_tau", self.gust_tau, strict=True))
+        if self.wind is not None:
+            w = np.asarray(self.wind, dtype=float)
+            if w.ndim != 1 or w.size not in (2, 3) or not np.all(np.isfinite(w)):
+                raise ValueError(
+                    f"wind must be 2 or 3 finite numbers (a force in N), got {self.wind!r}"
+                )
+            set_(self, "wind", tuple(float(x) for x in w) if np.any(w != 0) else None)
+        k = self.delay_steps
+        if isinstance(k, bool) or not isinstance(k, int | np.integer) or k < 0:
+            raise ValueError(f"delay_steps must be an integer ≥ 0 (control steps), got {k!r}")
+        set_(self, "delay_steps", int(k))
+        set_(self, "failure", Failure.parse(self.failure))
+
+    # ---------------------------------------------------------------- which options are on
+    @property
+    def saturates(self) -> bool:
+        return self.force_limit is not None
+
+    @property
+    def mismatched(self) -> bool:
+        return self.mass_range is not None or self.friction_range is not None
+
+    @property
+    def noisy(self) -> bool:
+        return self.obs_noise_std > 0
+
+    @property
+    def disturbed(self) -> bool:
+        return self.wind is not None or self.gust_std > 0
+
+    @property
+    def delayed(self) -> bool:
+        return self.delay_steps > 0
+
+    @property
+    def fails(self) -> bool:
+        return self.failure is not None
+
+    @property
+    def is_nominal(self) -> bool:
+        """True when every option is off (the env is exactly the paper's setting)."""
+        return not (
+            self.saturates
+            or self.mismatched
+            or self.noisy
+            or self.disturbed
+            or self.delayed
+            or self.fails
+        )
+
+    def wind_vector(self, dim: int) -> Array:
+        """The wind as a (d,) force; a 2-vector in 3-D is horizontal (z = 0)."""
+        w = np.zeros(dim)
+        if self.wind is not None:
+            if len(self.wind) > dim:
+                raise ValueError(
+                    f"wind has {len(self.wind)} components but the agents move in R^{dim}"
+                )
+            w[: len(self.wind)] = self.wind
+        return w
+
+    def describe(self) -> str:
+        """One line naming the options that are on (docs tables)."""
+        parts = []
+        if self.saturates:
+            parts.append(f"force_limit={self.force_limit:g} ({self.force_limit_kind})")
+        if self.mass_range is not None:
+            parts.append(f"mass×U{self.mass_range}")
+        if self.friction_range is not None:
+            parts.append(f"friction+U{self.friction_range}")
+        if self.noisy:
+            parts.append(f"obs_noise_std={self.obs_noise_std:g}")
+        if self.wind is not None:
+            parts.append(f"wind={self.wind}")
+        if self.gust_std > 0:
+            parts.append(f"gust_std={self.gust_std:g}, gust_tau={self.gust_tau:g}")
+        if self.delayed:
+            parts.append(f"delay_steps={self.delay_steps}")
+        if self.fails:
+            f = self.failure
+            who = "random agent" if f.agent is None else f"agent {f.agent}"
+            lo, hi = FAILURE_WINDOW
+            when = f"random t_f ∈ [{lo:g}, {hi:g}]·T" if f.time is None else f"t_f = {f.time:g} s"
+            parts.append(f"failure: {who}, {when}, {f.mode}")
+        return "; ".join(parts) or "none (the paper's setting)"
+
+
+#: The fixed benchmark bundles (docs/conditions.md): every comparison uses these.
+BENCHMARK_CONDITIONS: dict[str, Conditions] = {
+    "nominal": Conditions(),
+    "saturated": Conditions(force_limit=2.0, force_limit_kind="norm"),
+    "mismatch": Conditions(mass_range=(0.5, 2.0), friction_range=(0.0, 0.2)),
+    "noisy": Conditions(obs_noise_std=0.05),
+    "windy": Conditions(wind=(0.3, 0.0), gust_std=0.2, gust_tau=1.0),
+    "delayed": Conditions(delay_steps=2),
+    "failure": Conditions(failure=Failure(agent=None, time=None, mode="inert")),
+    "hard": Conditions(
+        force_limit=2.0,
+        force_limit_kind="norm",
+        mass_range=(0.5, 2.0),
+        friction_range=(0.0, 0.2),
+        obs_noise_std=0.05,
+        wind=(0.3, 0.0),
+        gust_std=0.2,
+        gust_tau=1.0,
+        delay_steps=2,
+        failure=Failure(agent=None, time=None, mode="inert"),
+    ),
+}
+
+CONDITION_FIELDS: tuple[str, ...] = tuple(f.name for f in fields(Conditions))
+
+
+def resolve_conditions(
+    conditions: str | Conditions | Mapping[str, Any] | None = None, **overrides: Any
+) -> Conditions:
+    """The env's :class:`Conditions`: a benchmark name, an instance or a dict of fields, with
+    individual keyword overrides (``UNSET`` = keep the bundle's value)."""
+    if conditions is None:
+        base = Conditions()
+    elif isinstance(conditions, str):
+        if conditions not in BENCHMARK_CONDITIONS:
+            raise ValueError(
+                f"unknown conditions {conditions!r}; choose from {sorted(BENCHMARK_CONDITIONS)}"
+            )
+        base = BENCHMARK_CONDITIONS[conditions]
+    elif isinstance(conditions, Conditions):
+        base = conditions
+    elif isinstance(conditions, Mapping):
+        unknown = set(conditions) - set(CONDITION_FIELDS)
+        if unknown:
+            raise ValueError(
+                f"unknown conditions fields {sorted(unknown)}; allowed: {CONDITION_FIELDS}"
+            )
+        base = Conditions(**conditions)
+    else:
+        raise ValueError(
+            "conditions must be None, a benchmark name "
+            f"{sorted(BENCHMARK_CONDITIONS)}, a Conditions or a dict, got {conditions!r}"
+        )
+    unknown = set(overrides) - set(CONDITION_FIELDS)
+    if unknown:
+        raise ValueError(
+            f"unknown condition options {sorted(unknown)}; allowed: {CONDITION_FIELDS}"
+        )
+    given = {k: v for k, v in overrides.items() if v is not UNSET}
+    return replace(base, **given) if given else base
+
+
+def check_conditions(
+    cond: Conditions, *, n_agents: int, dim: int, max_steps: int, dt: float, nominal_friction: Array
+) -> None:
+    """Checks that need the task: agent index, wind length, failure time, friction ≥ 0."""
+    cond.wind_vector(dim)
+    if (
+        cond.friction_range is not None
+        and float(np.min(nominal_friction)) + cond.friction_range[0] < 0
+    ):
+        raise ValueError(
+            f"friction_range {cond.friction_range} would make a plant friction negative "
+            f"(nominal friction min {float(np.min(nominal_friction)):g})"
+        )
+    f = cond.failure
+    if f is None:
+        return
+    if f.agent is not None and f.agent >= n_agents:
+        raise ValueError(f"failure agent {f.agent} out of range 0..{n_agents - 1}")
+    if f.time is not None and math.ceil(f.time / dt - 1e-9) >= max_steps:
+        raise ValueError(
+            f"failure time {f.time:g} s is not before the episode ends "
+            f"(max_steps · dt = {max_steps * dt:g} s)"
+        )
+
+
+def bundle_table() -> str:
+    """The benchmark bundles as a Markdown table (docs/conditions.md)."""
+    rows = ["| conditions= | options |", "|---|---|"]
+    rows += [f"| `{name}` | {cond.describe()} |" for name, cond in BENCHMARK_CONDITIONS.items()]
+    return "\n".join(rows) + "\n"
+
+
+if __name__ == "__main__":  # python -m formation_envs.conditions
+    print(bundle_table(), end="")

@@ -1,0 +1,305 @@
+"""Batched runtime of the realistic conditions (:mod:`formation_envs.conditions`) for B copies.
+
+:class:`Perturbations` is owned by the :class:`~formation_envs.engine.Engine`: it saturates and
+zeroes (failure) the commanded forces, holds the disturbance, draws the plant parameters, keeps
+the delay buffer, builds the perturbed observations and the failure-aware infos. The kernels
+are pure, batched functions; the equations are in the :mod:`formation_envs.conditions`
+docstring and docs/conditions.md.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import replace
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from formation_envs.conditions import FAILURE_WINDOW, Conditions
+from formation_envs.constraints import Distance, members
+from formation_envs.formation import Formation, RigidityReport
+from formation_envs.observation import ObservationBuilder
+
+if TYPE_CHECKING:  # config imports conditions; keep the runtime free of import cycles
+    from formation_envs.config import EnvConfig
+    from formation_envs.core import FormationSim
+
+Array = np.ndarray
+_TINY = 1e-12
+
+# --------------------------------------------------------------------------------------------
+# Batched kernels
+# --------------------------------------------------------------------------------------------
+
+
+def saturate(force: Array, limit: float, kind: str) -> tuple[Array, Array]:
+    """Actuator saturation of forces (..., N, d): the applied ũ and which agents hit the bound."""
+    if kind == "norm":
+        norm = np.sqrt(np.einsum("...i,...i->...", force, force))
+        scale = np.minimum(1.0, limit / np.maximum(norm, _TINY))
+        return force * scale[..., None], norm > limit
+    return np.clip(force, -limit, limit), np.any(np.abs(force) >= limit, axis=-1)
+
+
+def ou_coefficients(dt: float, tau: float, std: float) -> tuple[float, float]:
+    """(a, b) of the exact OU step g ← a g + b n: a = e^{−dt/τ}, b = σ √(1 − a²)."""
+    a = math.exp(-dt / tau)
+    return a, std * math.sqrt(-math.expm1(-2.0 * dt / tau))
+
+
+def constraint_energy_weights(formation: Formation) -> Array:
+    """w_c with energy_c = w_c |e_c|²: ¼ for distances, ½ otherwise (SPEC §2 table)."""
+    return np.array([0.25 if isinstance(c, Distance) else 0.5 for c in formation.constraints])
+
+
+def membership(formation: Formation) -> Array:
+    """(C, N) bool: constraint c involves agent i."""
+    m = np.zeros((len(formation.constraints), formation.n_agents), dtype=bool)
+    for ci, c in enumerate(formation.constraints):  # once per formation, not per step
+        m[ci, list(members(c))] = True
+    return m
+
+
+def surviving_formation(
+    formation: Formation, failed: Sequence[int]
+) -> tuple[Formation | None, list[int]]:
+    """What remains after ``failed`` agents drop out, with their constraints: a Formation over
+    the remaining agents (renumbered 0…) and their original indices; ``None`` when no
+    constraint remains."""
+    failed = set(int(i) for i in failed)
+    keep = [i for i in range(formation.n_agents) if i not in failed]
+    new = {old: k for k, old in enumerate(keep)}
+    kept = [c for c in formation.constraints if not failed & set(members(c))]
+    if not kept:
+        return None, keep
+    remap = []
+    for c in kept:
+        if hasattr(c, "vertex"):
+            remap.append(replace(c, vertex=new[c.vertex], b=new[c.b], c=new[c.c]))
+        else:
+            remap.append(replace(c, tail=new[c.tail], head=new[c.head]))
+    ref = formation.reference_positions[keep]
+    return Formation(len(keep), formation.dim, remap, reference_positions=ref), keep
+
+
+def surviving_rigidity(formation: Formation, failed: Sequence[int]) -> RigidityReport | None:
+    """Rigidity of what remains after ``failed`` agents drop out (their constraints with them),
+    over the remaining agents; ``None`` when no constraint remains."""
+    sub, _ = surviving_formation(formation, failed)
+    return None if sub is None else sub.rigidity()
+
+
+# --------------------------------------------------------------------------------------------
+# Runtime state of B copies
+# --------------------------------------------------------------------------------------------
+
+
+class Perturbations:
+    """Per-copy state of the conditions for B copies, driven by the Engine.
+
+    Draws come only from the copies' own RNGs (``Engine.rngs``): at reset, in this order after
+    the random start, plant masses, plant friction, failure agent, failure time, initial gusts,
+    observation noise; at every step one vectorised draw per copy (gust increments, then
+    observation noise). Options that are off draw nothing.
+    """
+
+    def __init__(self, config: EnvConfig, builder: ObservationBuilder, num_envs: int) -> None:
+        self.cond: Conditions = config.conditions
+        self.config = config
+        self.builder = builder
+        f = config.formation
+        b, n, d = num_envs, f.n_agents, f.dim
+        self.num_envs, self.n, self.d = b, n, d
+        cond = self.cond
+        self.wind = cond.wind_vector(d)
+        self.ou = ou_coefficients(config.dt, cond.gust_tau, cond.gust_std)
+        self.gust = np.zeros((b, n, d))
+        self.disturbance = np.zeros((b, n, d))
+        # noise: one measurement per ordered pair (i → j) a slot uses; index P = "no member"
+        inc = builder.inc
+        key1 = inc.agent * n + inc.other1
+        valid2 = inc.other2 != inc.agent
+        key2 = inc.agent * n + inc.other2
+        self._pair_keys = np.unique(np.concatenate([key1, key2[valid2]]))
+        p = len(self._pair_keys)
+        self._pair1 = np.searchsorted(self._pair_keys, key1)
+        self._pair2 = np.where(valid2, np.searchsorted(self._pair_keys, key2), p)
+        self.n_pairs = p
+        self._noise_size = (2 * p + n) * d if cond.noisy else 0
+        self._gust_size = n * d if cond.gust_std > 0 else 0
+        self._noise = np.zeros((b, self._noise_size))
+        # delay: ring buffer of the last k + 1 states, shared head index
+        k = cond.delay_steps
+        self._q_hist = np.zeros((k + 1, b, n, d))
+        self._v_hist = np.zeros((k + 1, b, n, d))
+        self._head = 0
+        # failure
+        self.fail_agent = np.full(b, -1, dtype=np.intp)
+        self.fail_step = np.full(b, np.iinfo(np.int64).max, dtype=np.int64)
+        self.member = membership(f)
+        self.energy_w = constraint_energy_weights(f)
+        pairs = f.sensing_pairs
+        self._pair_member = np.zeros((len(pairs), len(f.constraints)), dtype=bool)
+        lookup = {tuple(pq): k for k, pq in enumerate(pairs.tolist())}
+        for ci, c in enumerate(f.constraints):
+            m = members(c)
+            legs = [(m[0], m[1]), (m[0], m[2])] if len(m) == 3 else [m]
+            for a, bb in legs:
+                self._pair_member[lookup[tuple(sorted((a, bb)))], ci] = True
+        self._sensing = (pairs[:, 0], pairs[:, 1])
+        self._all_pairs = np.triu_indices(n, 1) if n <= 256 else self._sensing
+
+    # ---------------------------------------------------------------- reset
+    def reset(self, idx: Array, rngs: Sequence[np.random.Generator], sim: FormationSim) -> None:
+        """Per-episode draws for copies ``idx`` (plant, failure, gusts) and the delay buffer."""
+        cond, cfg, n = self.cond, self.config, self.n
+        for k in idx.tolist():  # one small draw per resetting copy, from its own stream
+            rng = rngs[k]
+            if cond.mass_range is not None:
+                sim.masses[k] = cfg.masses * rng.uniform(*cond.mass_range, size=n)
+            if cond.friction_range is not None:
+                sim.friction[k] = cfg.friction + rng.uniform(*cond.friction_range, size=n)
+            if cond.fails:
+                f = cond.failure
+                self.fail_agent[k] = rng.integers(n) if f.agent is None else f.agent
+                horizon = cfg.max_steps * cfg.dt
+                t = rng.uniform(*FAILURE_WINDOW) * horizon if f.time is None else f.time
+                self.fail_step[k] = min(math.ceil(t / cfg.dt - 1e-9), cfg.max_steps - 1)
+            if self._gust_size:
+                self.gust[k] = cond.gust_std * rng.standard_normal((n, self.d))
+            if self._noise_size:
+                self._noise[k] = rng.standard_normal(self._noise_size)
+        if cond.disturbed:
+            self.disturbance[idx] = self.wind + self.gust[idx]
+        if cond.delayed:
+            self._q_hist[:, idx] = sim.q[idx]
+            self._v_hist[:, idx] = sim.qdot[idx]
+
+    # ---------------------------------------------------------------- step
+    def failed(self, steps: Array) -> Array:
+        """(B, N) bool: agent i of copy b has failed by step ``steps[b]``."""
+        hit = np.arange(self.n)[None, :] == self.fail_agent[:, None]
+        return hit & (steps >= self.fail_step)[:, None]
+
+    def actuate(self, force: Array, steps: Array) -> tuple[Array, Array]:
+        """Applied force ũ (B, N, d) from the commanded one, and which agents saturated."""
+        cond = self.cond
+        if cond.saturates:
+            applied, sat = saturate(force, cond.force_limit, cond.force_limit_kind)
+        else:
+            applied, sat = force, np.zeros(force.shape[:2], dtype=bool)
+        if cond.fails:
+            failed = self.failed(steps)
+            applied = np.where(failed[..., None], 0.0, applied)
+            sat = sat & ~failed
+        return applied, sat
+
+    def advance(self, sim: FormationSim, rngs: Sequence[np.random.Generator]) -> None:
+        """After a plant step: gust OU update, delay buffer push, fresh observation noise."""
+        cond = self.cond
+        size = self._gust_size + self._noise_size
+        if size:
+            draws = np.stack([rng.standard_normal(size) for rng in rngs])  # one draw per copy
+            if self._gust_size:
+                a, b = self.ou
+                g = draws[:, : self._gust_size].reshape(self.gust.shape)
+                self.gust = a * self.gust + b * g
+            self._noise = draws[:, self._gust_size :]
+        if cond.disturbed:
+            self.disturbance = self.wind + self.gust
+        if cond.delayed:
+            self._head = (self._head + 1) % (cond.delay_steps + 1)
+            self._q_hist[self._head] = sim.q
+            self._v_hist[self._head] = sim.qdot
+
+    # ---------------------------------------------------------------- measurements
+    def measured_state(self, sim: FormationSim) -> tuple[Array, Array]:
+        """The (q, q̇) the relative measurements come from: k steps old with a delay."""
+        if not self.cond.delayed:
+            return sim.q, sim.qdot
+        old = (self._head + 1) % (self.cond.delay_steps + 1)  # the oldest entry = k steps ago
+        return self._q_hist[old], self._v_hist[old]
+
+    def observe(self, sim: FormationSim, steps: Array) -> Array:
+        """Observations (B, N, size) with delay, noise and failure masks applied."""
+        cond, lay = self.cond, self.builder.layout
+        qm, vm = self.measured_state(sim)
+        r1, w1, r2, w2 = self.builder.relative(qm, vm)
+        bsz, d, p = sim.q.shape[0], self.d, self.n_pairs
+        if cond.noisy:
+            s = cond.obs_noise_std
+            pn = self._noise[:, : 2 * p * d].reshape(bsz, 2, p, d)
+            zero = np.zeros((bsz, 2, 1, d))
+            pn = np.concatenate([pn, zero], axis=2)  # row P: no measurement (r2 of an edge)
+            r1 = r1 + s * pn[:, 0, self._pair1]
+            w1 = w1 + s * pn[:, 1, self._pair1]
+            r2 = r2 + s * pn[:, 0, self._pair2]
+            w2 = w2 + s * pn[:, 1, self._pair2]
+        obs = self.builder.build(sim.q, sim.qdot, sim.target_velocity, relative=(r1, w1, r2, w2))
+        if cond.noisy:
+            own = self._noise[:, 2 * p * d :].reshape(bsz, self.n, d)
+            obs[..., lay.velocity_error] += cond.obs_noise_std * own
+        if cond.fails:
+            failed = self.failed(steps)
+            if failed.any():
+                inc = self.builder.inc
+                active = self.active(failed)
+                slots = obs[..., lay.slots].reshape(bsz, self.n, lay.max_degree, lay.slot_size)
+                slots[:, inc.agent, inc.slot] *= active[:, inc.constraint, None]
+                obs[..., lay.slots] = slots.reshape(bsz, self.n, -1)
+                if cond.failure.mode == "removed":
+                    obs[failed] = 0.0
+        return obs
+
+    # ---------------------------------------------------------------- failure-aware metrics
+    def active(self, failed: Array) -> Array:
+        """(B, C) bool: constraints none of whose members has failed."""
+        return ~((failed.astype(np.int64) @ self.member.T.astype(np.int64)) > 0)
+
+    def update_infos(
+        self, infos: dict[str, Array], sim: FormationSim, steps: Array, sat: Array
+    ) -> None:
+        """Replace the info quantities by their failure-aware values; add the condition keys."""
+        cond = self.cond
+        if cond.saturates:
+            infos["saturation"] = sat.mean(axis=1).astype(float)
+        if not cond.fails:
+            return
+        failed = self.failed(steps)
+        infos["failed_agent"] = np.where(failed.any(axis=1), self.fail_agent, -1).astype(float)
+        any_failed = failed.any(axis=1)
+        if not any_failed.any():
+            return
+        alive = ~failed
+        active = self.active(failed)
+        f = sim.formation
+        err = f.constraint_errors(sim.q)
+        xi = sim.qdot - sim.target_velocity[:, None, :]
+        xi2 = np.einsum("bni,bni->bn", xi, xi) * alive
+        energy = np.sum(active * self.energy_w * err**2, axis=1)
+        ham = 0.5 * np.sum(sim.masses * xi2, axis=1) + energy
+        ferr = np.max(np.where(active, err, 0.0), axis=1)
+        verr = np.sqrt(np.max(xi2, axis=1))
+        pair_active = (active.astype(np.int64) @ self._pair_member.T.astype(np.int64)) > 0
+        cdist = np.min(np.where(pair_active, self._pair_dist(sim.q, self._sensing), np.inf), axis=1)
+        if cond.failure.mode == "removed":
+            i, j = self._all_pairs
+            both = alive[:, i] & alive[:, j]
+            mdist = np.min(np.where(both, self._pair_dist(sim.q, self._all_pairs), np.inf), axis=1)
+        else:
+            mdist = infos["min_distance"]
+        for key, val in (
+            ("hamiltonian", ham),
+            ("formation_error", ferr),
+            ("velocity_error", verr),
+            ("min_distance", mdist),
+            ("min_constraint_distance", cdist),
+        ):
+            infos[key] = np.where(any_failed, val, infos[key])
+
+    @staticmethod
+    def _pair_dist(q: Array, pairs: tuple[Array, Array]) -> Array:
+        i, j = pairs
+        diff = q[:, j] - q[:, i]
+        return np.sqrt(np.einsum("bpi,bpi->bp", diff, diff))
