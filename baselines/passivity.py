@@ -186,7 +186,9 @@ class PassivityController:
         self._index = {a: k for k, a in enumerate(self.agents)}
         self.bounds: tuple[Array, Array] | None = None
         if saturate:
-            spaces = [base.action_space(a) for a in self.agents]
+            # vector envs (formation_envs.vector) name the per-agent space agent_action_space
+            space_of = getattr(base, "agent_action_space", None) or base.action_space
+            spaces = [space_of(a) for a in self.agents]
             self.bounds = (
                 np.stack([np.asarray(s.low, dtype=float) for s in spaces]),
                 np.stack([np.asarray(s.high, dtype=float) for s in spaces]),

@@ -15,6 +15,7 @@ For each type the module gives the error ``e``, the energy term of ``H``, the co
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from typing import ClassVar
 
 import numpy as np
@@ -100,6 +101,25 @@ def _norm(x: Array) -> Array:
     return np.sqrt(np.einsum("...i,...i->...", x, x))
 
 
+def row_sum(x: Array) -> Array:
+    """``np.sum(x, axis=1)`` for (B, K), bit for bit. numpy sums fewer than 8 numbers left to
+    right, so for many short rows adding column by column gives the same numbers, faster."""
+    bsz, k = x.shape
+    if bsz < 64 or not 1 < k < 8:
+        return x.sum(axis=1)
+    out = x[:, 0] + x[:, 1]
+    for j in range(2, k):  # fewer than 8 columns, each vectorised over the batch
+        out += x[:, j]
+    return out
+
+
+def gather(q: Array, index: Array) -> Array:
+    """``q[:, index]`` as a C-contiguous ``(B, K, d)`` array (``np.take``: faster than fancy
+    indexing, and its layout does not depend on B, so later reductions are the same per row
+    whatever the batch size)."""
+    return q.take(index, axis=1)
+
+
 def _project(s: Array, x: Array) -> Array:
     """``P_s x = x − s (sᵀx)`` for batched unit vectors ``s``."""
     return x - s * np.einsum("...i,...i->...", s, x)[..., None]
@@ -123,30 +143,46 @@ class EdgeGroup:
     def size(self) -> int:
         return int(self.tail.shape[0])
 
+    @cached_property
+    def _target_sq(self) -> Array:
+        return self.target**2
+
     def edge_vectors(self, q: Array) -> Array:
         """z = (Bᵀ ⊗ I_d) q, shape (B, E, d)."""
-        return q[:, self.head] - q[:, self.tail]
+        return gather(q, self.head) - gather(q, self.tail)
 
     def error(self, q: Array) -> Array:
         """e: displacement z − z* (B,E,d); distance |z|² − d*² (B,E); bearing s − s* (B,E,d)."""
-        z = self.edge_vectors(q)
+        return self.error_from(self.edge_vectors(q))
+
+    def error_from(self, z: Array, z2: Array | None = None) -> Array:
+        """The error from edge vectors ``z`` (B, E, d); ``z2`` = |z|² if already known."""
         if self.kind == "displacement":
             return z - self.target
         if self.kind == "distance":
-            return np.einsum("bei,bei->be", z, z) - self.target**2
-        return z / np.maximum(_norm(z), _TINY)[..., None] - self.target
+            return (np.einsum("bei,bei->be", z, z) if z2 is None else z2) - self._target_sq
+        return (
+            z / np.maximum(_norm(z) if z2 is None else np.sqrt(z2), _TINY)[..., None] - self.target
+        )
 
     def energy(self, q: Array) -> Array:
         """Energy term of H per formation (B,): ½Σ|z̄|², ¼Σe², ½Σ|e|²."""
-        e = self.error(q)
-        if self.kind == "distance":
-            return 0.25 * np.sum(e**2, axis=1)
-        return 0.5 * np.sum(e**2, axis=(1, 2))
+        return self.energy_from(self.error(q))
+
+    def energy_from(self, e: Array) -> Array:
+        """The energy term from the error ``e`` (see :meth:`energy`)."""
+        bsz = e.shape[0]
+        sq = np.square(e).reshape(bsz, -1)
+        return (0.25 if self.kind == "distance" else 0.5) * row_sum(sq)
+
+    def magnitude(self, e: Array) -> Array:
+        """|e| per constraint, (B, E)."""
+        return np.abs(e) if e.ndim == 2 else _norm(e)
 
     def jacobian_velocity(self, q: Array, qdot: Array) -> Array:
         """J q̇: displacement ż (B,E,d); distance zᵀż = R^d q̇ (B,E); bearing P_s ż/|z| (B,E,d)."""
         z = self.edge_vectors(q)
-        zdot = qdot[:, self.head] - qdot[:, self.tail]
+        zdot = self.edge_vectors(qdot)
         if self.kind == "displacement":
             return zdot
         if self.kind == "distance":
@@ -210,8 +246,9 @@ class AngleGroup:
 
     def _geometry(self, q: Array) -> tuple[Array, Array, Array, Array, Array, Array]:
         """s_ab, s_ac, |q_b − q_a|, |q_c − q_a|, g_b, g_c (SPEC §2 angle row)."""
-        zab = q[:, self.b] - q[:, self.vertex]
-        zac = q[:, self.c] - q[:, self.vertex]
+        qa = gather(q, self.vertex)
+        zab = gather(q, self.b) - qa
+        zac = gather(q, self.c) - qa
         rab = np.maximum(_norm(zab), _TINY)
         rac = np.maximum(_norm(zac), _TINY)
         sab = zab / rab[..., None]
@@ -231,14 +268,22 @@ class AngleGroup:
 
     def energy(self, q: Array) -> Array:
         """½ Σ e_l² per formation (B,)."""
-        return 0.5 * np.sum(self.error(q) ** 2, axis=1)
+        return self.energy_from(self.error(q))
+
+    def energy_from(self, e: Array) -> Array:
+        """½ Σ e_l² from the error ``e`` (B, M)."""
+        return 0.5 * row_sum(np.square(e))
+
+    def magnitude(self, e: Array) -> Array:
+        """|e_l|, (B, M)."""
+        return np.abs(e)
 
     def jacobian_velocity(self, q: Array, qdot: Array) -> Array:
         """R^a q̇ = g_b·(q̇_b − q̇_a) + g_c·(q̇_c − q̇_a), shape (B, M)."""
         *_, gb, gc = self._geometry(q)
-        va = qdot[:, self.vertex]
-        return np.einsum("bmi,bmi->bm", gb, qdot[:, self.b] - va) + np.einsum(
-            "bmi,bmi->bm", gc, qdot[:, self.c] - va
+        va = gather(qdot, self.vertex)
+        return np.einsum("bmi,bmi->bm", gb, gather(qdot, self.b) - va) + np.einsum(
+            "bmi,bmi->bm", gc, gather(qdot, self.c) - va
         )
 
     def jacobian_transpose(self, q: Array, w: Array, n_agents: int) -> Array:

@@ -2,17 +2,189 @@
 
 The world owns the physics and the formation quantities; environments own the API. Arrays are
 ``(B, N, d)``; the single environments use B = 1.
+
+Cost per step is O(B·(N + E)) (``min_distance``: O(B·N log N)): edge quantities are
+gathered once (``np.take`` on index arrays) and shared by H^cl, the errors, the distances and
+the observations of the same state (a cache that any outside access to ``q``, ``q̇``,
+``masses``, ``friction`` or ``target_velocity`` drops, so ``sim.q[idx] = …`` is always safe).
 """
 
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial import cKDTree
 
-from formation_envs.dynamics import tracking_energy, zoh_step
+from formation_envs.constraints import EdgeGroup, gather, row_sum
+from formation_envs.dynamics import ZOHCoefficients, zoh_apply
 from formation_envs.formation import Formation
 from formation_envs.observation import ObservationBuilder
 
 Array = np.ndarray
+
+#: Up to this many agents ``min_distance`` checks all N(N−1)/2 pairs directly; above, exact
+#: O(N log N) searches: a k-d tree per copy (N ≥ KDTREE_MIN_AGENTS, or few copies), else a
+#: sort-and-sweep along x vectorised over the copies.
+ALL_PAIRS_MAX = 32
+KDTREE_MIN_AGENTS = 128
+#: Observations of large batches are built this many bytes (of float64 rows) at a time.
+OBS_CHUNK_BYTES = 1 << 19
+
+
+def _sq_norm(x: Array) -> Array:
+    return np.einsum("bpi,bpi->bp", x, x)
+
+
+def row_min(x: Array) -> Array:
+    """``x.min(axis=1)`` for (B, K); with many short rows column by column (numpy's reduction
+    over a short inner axis costs ~10 ns per element; this is exact, min has no rounding)."""
+    bsz, k = x.shape
+    if bsz < 64 or k > 16:
+        return x.min(axis=1)
+    out = x[:, 0].copy()
+    for j in range(1, k):  # K ≤ 16 columns, each vectorised over the batch
+        np.minimum(out, x[:, j], out=out)
+    return out
+
+
+def row_max(x: Array) -> Array:
+    """``x.max(axis=1)`` for (B, K); see :func:`row_min`."""
+    bsz, k = x.shape
+    if bsz < 64 or k > 16:
+        return x.max(axis=1)
+    out = x[:, 0].copy()
+    for j in range(1, k):
+        np.maximum(out, x[:, j], out=out)
+    return out
+
+
+class _lazy:
+    """A per-instance cached attribute (``functools.cached_property`` without its lock, which
+    costs microseconds per first access in Python 3.11: this runs several times per step)."""
+
+    def __init__(self, fn) -> None:
+        self.fn, self.name = fn, fn.__name__
+        self.__doc__ = fn.__doc__
+
+    def __get__(self, obj, cls=None):
+        if obj is None:
+            return self
+        value = obj.__dict__[self.name] = self.fn(obj)
+        return value
+
+
+class _Measured:
+    """Quantities of one state (q, q̇), each computed at most once (see the module docstring)."""
+
+    def __init__(self, sim: FormationSim) -> None:
+        self.sim = sim
+        self.q, self.qdot = sim._q, sim._qdot
+
+    @_lazy
+    def xi(self) -> Array:
+        """ξ = q̇ − v*, (B, N, d)."""
+        return self.qdot - self.sim._target_velocity[:, None, :]
+
+    @_lazy
+    def xi_sq(self) -> Array:
+        return _sq_norm(self.xi)
+
+    @_lazy
+    def edge_vectors(self) -> dict[str, tuple[Array, Array | None]]:
+        """Per edge group: z (B, E, d) and |z|² (distance groups; else None)."""
+        out = {}
+        for kind, g in self.sim._edge_groups:
+            z = g.edge_vectors(self.q)
+            out[kind] = (z, _sq_norm(z) if kind == "distance" else None)
+        return out
+
+    @_lazy
+    def errors(self) -> dict[str, Array]:
+        """e per group, in ``formation.groups`` order (as ``Formation.errors``)."""
+        out = {}
+        edges = self.edge_vectors
+        for kind, g in self.sim.formation.groups.items():
+            if isinstance(g, EdgeGroup):
+                out[kind] = g.error_from(*edges[kind])
+            else:
+                out[kind] = g.error(self.q)
+        return out
+
+    @_lazy
+    def energy(self) -> Array:
+        groups = self.sim.formation.groups
+        return sum(groups[k].energy_from(e) for k, e in self.errors.items())
+
+    @_lazy
+    def hamiltonian(self) -> Array:
+        tracking = 0.5 * row_sum(self.sim._masses * self.xi_sq)
+        return tracking + self.energy
+
+    @_lazy
+    def min_constraint_sq(self) -> Array:
+        sim = self.sim
+        if sim._pairs_are_edges:
+            best = None
+            for z, z2 in self.edge_vectors.values():
+                m = row_min(_sq_norm(z) if z2 is None else z2)
+                best = m if best is None else np.minimum(best, m)
+            return best
+        i, j = sim._pairs
+        return row_min(_sq_norm(gather(self.q, j) - gather(self.q, i)))
+
+    @_lazy
+    def min_sq(self) -> Array:
+        sim = self.sim
+        if sim._other_pairs is None:
+            q = self.q
+            n, bsz = q.shape[1], q.shape[0]
+            if (n >= KDTREE_MIN_AGENTS or bsz <= 4) and np.isfinite(q).all():
+                return _kdtree_min_sq(q, self.min_constraint_sq)
+            return _sweep_min_sq(q, self.min_constraint_sq)
+        i, j = sim._other_pairs
+        if len(i) == 0:
+            return self.min_constraint_sq
+        return np.minimum(
+            self.min_constraint_sq, row_min(_sq_norm(gather(self.q, j) - gather(self.q, i)))
+        )
+
+
+def _kdtree_min_sq(q: Array, bound: Array) -> Array:
+    """Exact min over all pairs of |q_j − q_i|², (B,), with a k-d tree per copy.
+
+    ``bound`` (B,) is a pair's squared distance (the closest constraint pair): only pairs within
+    √bound can beat it, and the tree lists those (``query_pairs``, O(N log N)); their squared
+    distances are then computed as everywhere else, so the result is the all-pairs minimum.
+    """
+    out = bound.copy()
+    for b in range(q.shape[0]):  # a loop over copies, each O(N log N) in C
+        radius = float(np.sqrt(bound[b])) * (1.0 + 1e-9)
+        tree = cKDTree(q[b], balanced_tree=False, compact_nodes=False)
+        pairs = tree.query_pairs(radius, output_type="ndarray")
+        if len(pairs):
+            diff = q[b, pairs[:, 1]] - q[b, pairs[:, 0]]
+            out[b] = min(out[b], float(np.min(np.einsum("pi,pi->p", diff, diff))))
+    return out
+
+
+def _sweep_min_sq(q: Array, bound: Array) -> Array:
+    """Exact min over all pairs of |q_j − q_i|², (B,), by sorting along x per copy.
+
+    With agents sorted by x, pairs k apart in the order only need checking while some
+    Δx² < the best squared distance so far (``bound``, e.g. the closest constraint pair):
+    the x-gap only grows with k. O(B·N·(log N + K)) with K the number of x-neighbours
+    closer than the minimum distance (small for spread-out formations).
+    """
+    order = np.argsort(q[..., 0], axis=1, kind="stable")
+    qs = np.take_along_axis(q, order[..., None], axis=1)
+    xs = qs[..., 0]
+    best = bound.copy()
+    n = q.shape[1]
+    for k in range(1, n):  # loop over order offsets, each vectorised over copies and agents
+        gap = xs[:, k:] - xs[:, :-k]
+        if not np.any(gap * gap < best[:, None]):
+            break
+        best = np.minimum(best, np.min(_sq_norm(qs[:, k:] - qs[:, :-k]), axis=1))
+    return best
 
 
 class FormationSim:
@@ -34,69 +206,181 @@ class FormationSim:
         dt: float,
     ) -> None:
         self.formation = formation
-        self.masses = np.asarray(masses, dtype=float)
-        self.friction = np.asarray(friction, dtype=float)
-        self.target_velocity = np.asarray(target_velocity, dtype=float)
+        self._masses = np.asarray(masses, dtype=float)
+        self._friction = np.asarray(friction, dtype=float)
+        self._target_velocity = np.asarray(target_velocity, dtype=float)
         self.dt = float(dt)
         self.obs_builder = ObservationBuilder(formation)
-        bsz, n, d = self.masses.shape[0], formation.n_agents, formation.dim
-        self.q = np.zeros((bsz, n, d))
-        self.qdot = np.zeros((bsz, n, d))
+        bsz, n, d = self._masses.shape[0], formation.n_agents, formation.dim
+        self._q = np.zeros((bsz, n, d))
+        self._qdot = np.zeros((bsz, n, d))
+        self._memo: _Measured | None = None
+        self._zoh: ZOHCoefficients | None = None
         pairs = formation.sensing_pairs
         self._pairs = (pairs[:, 0], pairs[:, 1])
-        self._all_pairs = np.triu_indices(n, 1) if n <= 256 else None
+        # small N: min_distance = min(constraint pairs, the other pairs), both gathered
+        self._other_pairs = None
+        if n <= ALL_PAIRS_MAX:
+            sensed = {tuple(p) for p in pairs.tolist()}
+            other = [
+                p
+                for p in zip(*np.triu_indices(n, 1), strict=True)
+                if tuple(map(int, p)) not in sensed
+            ]
+            self._other_pairs = (
+                tuple(np.array(c, dtype=np.intp).reshape(-1) for c in zip(*other, strict=True))
+                if other
+                else (np.zeros(0, np.intp), np.zeros(0, np.intp))
+            )
+        self._edge_groups = [
+            (k, g) for k, g in formation.groups.items() if isinstance(g, EdgeGroup)
+        ]
+        edge_pairs = {
+            tuple(sorted(p))
+            for _, g in self._edge_groups
+            for p in zip(g.tail.tolist(), g.head.tolist(), strict=True)
+        }
+        self._pairs_are_edges = edge_pairs == {tuple(p) for p in pairs.tolist()}
+
+    # -------------------------------------------------------------- state (drops the cache)
+    @property
+    def q(self) -> Array:
+        """Positions (B, N, d). Reading it from outside drops the step cache (it may be written)."""
+        self._memo = None
+        return self._q
+
+    @q.setter
+    def q(self, value: Array) -> None:
+        self._memo = None
+        self._q = value
+
+    @property
+    def qdot(self) -> Array:
+        """Velocities (B, N, d); see :attr:`q`."""
+        self._memo = None
+        return self._qdot
+
+    @qdot.setter
+    def qdot(self, value: Array) -> None:
+        self._memo = None
+        self._qdot = value
+
+    @property
+    def masses(self) -> Array:
+        """m_i, (B, N)."""
+        self._memo = self._zoh = None
+        return self._masses
+
+    @masses.setter
+    def masses(self, value: Array) -> None:
+        self._memo = self._zoh = None
+        self._masses = np.asarray(value, dtype=float)
+
+    @property
+    def friction(self) -> Array:
+        """D^r_i, (B, N)."""
+        self._memo = self._zoh = None
+        return self._friction
+
+    @friction.setter
+    def friction(self, value: Array) -> None:
+        self._memo = self._zoh = None
+        self._friction = np.asarray(value, dtype=float)
+
+    @property
+    def target_velocity(self) -> Array:
+        """v*, (B, d)."""
+        self._memo = None
+        return self._target_velocity
+
+    @target_velocity.setter
+    def target_velocity(self, value: Array) -> None:
+        self._memo = None
+        self._target_velocity = np.asarray(value, dtype=float)
 
     @property
     def num_envs(self) -> int:
-        return self.q.shape[0]
+        return self._q.shape[0]
 
     def set_state(self, q: Array, qdot: Array, index: Array | slice = slice(None)) -> None:
-        self.q[index] = q
-        self.qdot[index] = qdot
+        self._memo = None
+        self._q[index] = q
+        self._qdot[index] = qdot
 
     def step(self, force: Array) -> None:
         """Hold ``force`` (B, N, d) for one control period."""
-        self.q, self.qdot = zoh_step(self.q, self.qdot, force, self.masses, self.friction, self.dt)
+        if self._zoh is None:
+            self._zoh = ZOHCoefficients.from_params(self._masses, self._friction, self.dt)
+        self._memo = None
+        self._q, self._qdot = zoh_apply(self._q, self._qdot, force, self._zoh)
+
+    @property
+    def _m(self) -> _Measured:
+        if self._memo is None:
+            self._memo = _Measured(self)
+        return self._memo
 
     # -------------------------------------------------------------- measured quantities
     def hamiltonian(self) -> Array:
         """H^cl = Σ_i |p_i − m_i v*|²/(2 m_i) + formation energy (SPEC §3), ``(B,)``."""
-        return tracking_energy(self.qdot, self.masses, self.target_velocity) + self.formation.energy(
-            self.q
-        )
+        return self._m.hamiltonian
 
     def formation_error(self) -> Array:
         """max |e| over all constraints, ``(B,)``."""
-        return self.formation.max_error(self.q)
+        groups, worst = self.formation.groups, None
+        for kind, e in self._m.errors.items():
+            m = row_max(groups[kind].magnitude(e))
+            worst = m if worst is None else np.maximum(worst, m)
+        return worst
 
     def velocity_error(self) -> Array:
         """max_i |q̇_i − v*|, ``(B,)``."""
-        xi = self.qdot - self.target_velocity[:, None, :]
-        return np.sqrt(np.max(np.einsum("bni,bni->bn", xi, xi), axis=1))
-
-    def _min_over(self, pairs: tuple[Array, Array]) -> Array:
-        i, j = pairs
-        diff = self.q[:, j] - self.q[:, i]
-        return np.sqrt(np.min(np.einsum("bpi,bpi->bp", diff, diff), axis=1))
+        return np.sqrt(row_max(self._m.xi_sq))
 
     def min_distance(self) -> Array:
-        """Smallest distance between any two agents, ``(B,)`` (constraint pairs when N > 256)."""
-        return self._min_over(self._all_pairs if self._all_pairs is not None else self._pairs)
+        """Smallest distance between any two agents, ``(B,)`` (exact for every N)."""
+        return np.sqrt(self._m.min_sq)
 
     def min_constraint_distance(self) -> Array:
         """Smallest distance between two agents sharing a constraint, ``(B,)``: where bearings
         and angles become undefined (the termination test)."""
-        return self._min_over(self._pairs)
+        return np.sqrt(self._m.min_constraint_sq)
 
     def is_finite(self) -> Array:
-        return np.all(np.isfinite(self.q), axis=(1, 2)) & np.all(np.isfinite(self.qdot), axis=(1, 2))
+        """(B,) bool: copies whose q and q̇ are finite."""
+        q, qdot = self._q, self._qdot
+        if np.isfinite(q).all() and np.isfinite(qdot).all():  # the usual case: one pass each
+            return np.ones(q.shape[0], dtype=bool)
+        return np.all(np.isfinite(q), axis=(1, 2)) & np.all(np.isfinite(qdot), axis=(1, 2))
 
-    def observations(self) -> Array:
-        """Local observations of every agent, ``(B, N, obs_size)``."""
-        return self.obs_builder.build(self.q, self.qdot, self.target_velocity)
+    def observations(
+        self, dtype: np.dtype | type = np.float64, index: Array | None = None
+    ) -> Array:
+        """Local observations of every agent, ``(B, N, obs_size)`` (``dtype``, default float64);
+        with ``index``, only those copies' (the same numbers as their rows of the full batch)."""
+        if index is not None:
+            q, qdot = self._q[index], self._qdot[index]
+            return self.obs_builder.build(q, qdot, self._target_velocity[index], dtype=dtype)
+        m = self._m
+        errors = [m.errors[kind] for kind, _ in self._edge_groups]
+        build = self.obs_builder.build_from_errors
+        bsz = m.q.shape[0]
+        lay = self.obs_builder.layout
+        chunk = max(16, OBS_CHUNK_BYTES // (self.formation.n_agents * lay.size * 8))
+        if bsz <= chunk:
+            return build(m.q, m.qdot, m.xi, errors, dtype)
+        # large batches in cache-sized chunks: the temporaries stay in cache (same numbers)
+        obs = np.empty((bsz, self.formation.n_agents, lay.size), dtype=dtype)
+        for s in range(0, bsz, chunk):
+            sl = slice(s, s + chunk)
+            build(m.q[sl], m.qdot[sl], m.xi[sl], [e[sl] for e in errors], dtype, out=obs[sl])
+        return obs
 
     def global_state(self) -> Array:
         """[q − centroid, q̇ − v*] flattened per copy, ``(B, 2·N·d)``."""
-        centred = self.q - self.q.mean(axis=1, keepdims=True)
-        xi = self.qdot - self.target_velocity[:, None, :]
-        return np.concatenate([centred.reshape(self.num_envs, -1), xi.reshape(self.num_envs, -1)], 1)
+        q = self._q
+        centred = q - q.mean(axis=1, keepdims=True)
+        xi = self._qdot - self._target_velocity[:, None, :]
+        return np.concatenate(
+            [centred.reshape(self.num_envs, -1), xi.reshape(self.num_envs, -1)], 1
+        )

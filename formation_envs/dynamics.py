@@ -16,6 +16,8 @@ All functions are batched: positions and velocities are ``(B, N, d)``, parameter
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 Array = np.ndarray
@@ -43,6 +45,50 @@ def zoh_step(
     acc = force / masses[..., None]
     q_next = q + phi1[..., None] * qdot + phi2[..., None] * acc
     qdot_next = decay[..., None] * qdot + phi1[..., None] * acc
+    return q_next, qdot_next
+
+
+@dataclass(frozen=True)
+class ZOHCoefficients:
+    """Precomputed :func:`zoh_coefficients` for repeated steps with fixed m_i, D^r_i.
+
+    Each field is a plain float when it is the same for every agent and copy (the common case),
+    else a ``(B, N, 1)`` array; ``masses`` is ``None`` when every m_i = 1 (no division).
+    :func:`zoh_apply` with these gives exactly the numbers of :func:`zoh_step`.
+    """
+
+    decay: Array | float
+    phi1: Array | float
+    phi2: Array | float
+    masses: Array | float | None
+
+    @classmethod
+    def from_params(cls, masses: Array, friction: Array, dt: float) -> ZOHCoefficients:
+        decay, phi1, phi2 = zoh_coefficients(friction, masses, dt)
+        m = np.asarray(masses, dtype=float)
+
+        def compact(x: Array) -> Array | float:
+            flat = x.reshape(-1)
+            if flat.size and np.all(flat == flat[0]):
+                return float(flat[0])
+            return x[..., None]
+
+        mass = compact(np.broadcast_to(m, decay.shape))
+        unit = isinstance(mass, float) and mass == 1.0
+        return cls(compact(decay), compact(phi1), compact(phi2), None if unit else mass)
+
+
+def zoh_apply(q: Array, qdot: Array, force: Array, c: ZOHCoefficients) -> tuple[Array, Array]:
+    """:func:`zoh_step` with precomputed coefficients (same arithmetic, fewer temporaries)."""
+    acc = force if c.masses is None else force / c.masses
+    q_next = c.phi1 * qdot
+    q_next += q
+    q_next += c.phi2 * acc
+    qdot_next = c.phi1 * acc
+    if isinstance(c.decay, float) and c.decay == 1.0:
+        qdot_next += qdot
+    else:
+        qdot_next += c.decay * qdot
     return q_next, qdot_next
 
 

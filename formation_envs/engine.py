@@ -171,7 +171,8 @@ class Engine:
         finite &= np.isfinite(infos["hamiltonian"])
         with np.errstate(over="ignore"):  # a finite float64 state can overflow float32
             obs = self.observations()  # with conditions: delayed, noisy, failure-masked
-        finite &= np.all(np.isfinite(obs), axis=(1, 2))
+        if not np.isfinite(obs).all():  # rare; the per-copy test only then (H4: half the cost)
+            finite &= np.all(np.isfinite(obs), axis=(1, 2))
         rewards = np.where(
             finite, -cfg.dt * (infos["hamiltonian"] + cfg.effort_weight * effort), 0.0
         )

@@ -37,6 +37,8 @@ Array = np.ndarray
 REALISATION_TOL = 1e-6
 #: Relative singular-value threshold for the rank of the rigidity matrix.
 RANK_RTOL = 1e-8
+#: Above this many degrees of freedom dN, rigidity is first certified sparsely (no dense SVD).
+SPARSE_RIGIDITY_DOF = 400
 
 # Which trivial motions each type is invariant to: (rotation, scaling); translation always.
 _INVARIANCE = {
@@ -243,7 +245,13 @@ class Formation:
             if x0 is None:
                 x0 = rng.normal(scale=scale * np.sqrt(n), size=n * d)
             sol = least_squares(
-                self._residual, x0, jac=self._residual_jac, method="trf", xtol=1e-15, ftol=1e-15, gtol=1e-15
+                self._residual,
+                x0,
+                jac=self._residual_jac,
+                method="trf",
+                xtol=1e-15,
+                ftol=1e-15,
+                gtol=1e-15,
             )
             pos = sol.x.reshape(n, d)
             err = self.max_error(pos)[0]
@@ -272,7 +280,11 @@ class Formation:
     def _unmet(self, pos: Array) -> list[tuple[Constraint, float]]:
         """Constraints whose error exceeds the tolerance at ``pos``, worst first."""
         errs = self.constraint_errors(pos)[0]
-        bad = [(c, float(r)) for c, r in zip(self.constraints, errs) if r > REALISATION_TOL]
+        bad = [
+            (c, float(r))
+            for c, r in zip(self.constraints, errs, strict=True)
+            if r > REALISATION_TOL
+        ]
         return sorted(bad, key=lambda cr: -cr[1])
 
     def _length_scale(self) -> float:
@@ -304,8 +316,7 @@ class Formation:
         q = _as_batch(q)
         out = np.empty((q.shape[0], len(self.constraints)))
         for kind, e in self.errors(q).items():
-            mag = np.abs(e) if e.ndim == 2 else np.sqrt(np.sum(e**2, axis=-1))
-            out[:, self._order[kind]] = mag
+            out[:, self._order[kind]] = self.groups[kind].magnitude(e)
         return out
 
     @cached_property
@@ -318,7 +329,16 @@ class Formation:
 
     def max_error(self, q: Array) -> Array:
         """max |e| over all constraints, per formation ``(B,)``."""
-        return np.max(self.constraint_errors(q), axis=1)
+        q = _as_batch(q)
+        return self.max_error_from(self.errors(q))
+
+    def max_error_from(self, errors: dict[str, Array]) -> Array:
+        """max |e| from per-type errors (as returned by :meth:`errors`), ``(B,)``."""
+        worst = None
+        for kind, e in errors.items():
+            m = np.max(self.groups[kind].magnitude(e), axis=1)
+            worst = m if worst is None else np.maximum(worst, m)
+        return worst
 
     def energy(self, q: Array) -> Array:
         """Formation energy (the potential part of H^cl), ``(B,)``."""
@@ -352,12 +372,30 @@ class Formation:
         return d + (d * (d - 1) // 2 if rotation else 0) + (1 if scaling else 0)
 
     def rigidity(self, positions: Array | None = None) -> RigidityReport:
-        """Infinitesimal rigidity at ``positions`` (default: the reference realisation)."""
-        pos = self.reference_positions if positions is None else np.asarray(positions, float)
+        """Infinitesimal rigidity at ``positions`` (default: the reference realisation).
+
+        ``rank`` is the number of singular values of ∂e/∂q above ``RANK_RTOL · max(σ_max, 1)``.
+        Large formations (dN > :data:`SPARSE_RIGIDITY_DOF`) are first checked sparsely
+        (:func:`_certify_rigid`, O(N + E) memory); only when that cannot certify rigidity is the
+        dense O((dN)³) SVD run. The report at the reference realisation is cached.
+        """
+        if positions is None:
+            return self._reference_rigidity
+        return self._rigidity_at(np.asarray(positions, float))
+
+    @cached_property
+    def _reference_rigidity(self) -> RigidityReport:
+        return self._rigidity_at(self.reference_positions)
+
+    def _rigidity_at(self, pos: Array) -> RigidityReport:
         jac = self.jacobian(pos)[0]
-        sv = np.linalg.svd(jac, compute_uv=False)
-        rank = int(np.sum(sv > RANK_RTOL * max(sv.max(initial=0.0), 1.0)))
         dof = self.n_agents * self.dim
+        rank = None
+        if dof > SPARSE_RIGIDITY_DOF:
+            rank = _certify_rigid(jac, self._trivial_basis(pos), dof - self.trivial_motions)
+        if rank is None:
+            sv = np.linalg.svd(jac, compute_uv=False)
+            rank = int(np.sum(sv > RANK_RTOL * max(sv.max(initial=0.0), 1.0)))
         required = dof - self.trivial_motions
         return RigidityReport(
             rank=rank,
@@ -367,6 +405,23 @@ class Formation:
             trivial_motions=self.trivial_motions,
             degrees_of_freedom=dof,
         )
+
+    def _trivial_basis(self, pos: Array) -> Array:
+        """Orthonormal basis ``(dN, t)`` of the motions every constraint is invariant to, at
+        ``pos``: translations, rotations (if all types allow them), scaling (likewise)."""
+        n, d = self.n_agents, self.dim
+        c = pos - pos.mean(axis=0)
+        vecs = [np.tile(np.eye(d)[k], n) for k in range(d)]
+        if all(_INVARIANCE[k][0] for k in self.groups):
+            for a in range(d):
+                for b in range(a + 1, d):
+                    w = np.zeros((n, d))
+                    w[:, a], w[:, b] = -c[:, b], c[:, a]
+                    vecs.append(w.ravel())
+        if all(_INVARIANCE[k][1] for k in self.groups):
+            vecs.append(c.ravel())
+        basis, _ = np.linalg.qr(np.stack(vecs, axis=1))
+        return basis
 
     def require_rigid(self, what: str = "this task") -> None:
         """Raise ``ValueError`` unless the formation is infinitesimally rigid."""
@@ -417,11 +472,64 @@ def _check_nonzero(c: Constraint, *vectors: Array) -> None:
             raise ValueError(f"{_describe(c)}: agents coincide in the reference shape")
 
 
+def _certify_rigid(jac: Array, trivial: Array, required: int) -> int | None:
+    """``required`` if the rigidity matrix ``jac`` (rows, dN) provably has that rank, else None.
+
+    ``trivial`` (dN, t) spans motions in the null space of ``jac``. Deleting t columns C on which
+    ``trivial`` is invertible (pivoted QR) keeps the rank (every null vector is a trivial motion
+    plus one vanishing on C), so rank = dN − t iff J' = jac[:, ¬C] has full column rank. By
+    interlacing σ_min(J') ≤ σ_{dN−t}(jac), so σ_min(J') above the rank threshold (with a
+    margin) means rank = dN − t. σ_min(J')² is the smallest eigenvalue of the sparse J'ᵀJ'
+    (shift-invert Lanczos on a sparse LU): an estimate, not a proof, which is why anything short
+    of a clear margin goes to the dense SVD.
+    """
+    import scipy.linalg
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import eigsh
+
+    dof, t = trivial.shape
+    if required != dof - t or required <= 0:
+        return None
+    scale = max(float(np.max(np.abs(jac), initial=0.0)), 1e-300)
+    if np.max(np.abs(jac @ trivial)) > 1e-9 * scale * np.sqrt(dof):
+        return None  # the trivial motions are not (numerically) in the null space
+    _, _, piv = scipy.linalg.qr(trivial.T, pivoting=True, mode="economic")
+    keep = np.setdiff1d(np.arange(dof), piv[:t])
+    js = sp.csc_matrix(jac)
+    norm_sq = float(sp.linalg.norm(js.T @ js, 1))  # ≥ σ_max(jac)²: a conservative threshold
+    jp = js[:, keep]
+    gram = (jp.T @ jp).tocsc()
+    try:
+        lam = float(eigsh(gram, k=1, sigma=0.0, which="LM", return_eigenvectors=False)[0])
+    except (RuntimeError, ValueError, np.linalg.LinAlgError):
+        return None  # singular (not rigid) or ill-posed: let the dense SVD decide
+    tol = RANK_RTOL * max(np.sqrt(norm_sq), 1.0)
+    # a margin of 10 on σ (100 on λ) over the dense test's threshold; tests/test_vector.py checks
+    # this path against the dense SVD
+    if lam > 0 and np.sqrt(lam) > 10.0 * tol:
+        return required
+    return None
+
+
 def closest_pair(pos: Array) -> tuple[float, int, int]:
-    """The smallest distance between two agents of ``pos`` (N, d) and their indices (i < j)."""
+    """The smallest distance between two agents of ``pos`` (N, d) and their indices (i < j).
+
+    O(N log N) with a k-d tree for large N (same value and pair as the all-pairs search)."""
+    pos = np.asarray(pos, dtype=float)
+    if len(pos) > 64 and np.all(np.isfinite(pos)):
+        from scipy.spatial import cKDTree
+
+        tree = cKDTree(pos)
+        near, _ = tree.query(pos, k=2)
+        cand = np.array(sorted(tree.query_pairs(float(np.min(near[:, 1])) * (1 + 1e-9) + 1e-300)))
+        if len(cand):
+            i, j = cand[:, 0], cand[:, 1]  # i < j, sorted row-major like the dense argmin
+            diff = pos[i] - pos[j]
+            dist = np.sqrt(np.sum(diff**2, axis=-1))
+            k = int(np.argmin(dist))
+            return float(dist[k]), int(i[k]), int(j[k])
     diff = pos[:, None, :] - pos[None, :, :]
     dist = np.sqrt(np.sum(diff**2, axis=-1))
     np.fill_diagonal(dist, np.inf)
     i, j = np.unravel_index(np.argmin(dist), dist.shape)
     return float(dist[i, j]), int(min(i, j)), int(max(i, j))
-

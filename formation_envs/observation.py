@@ -31,12 +31,22 @@ from functools import cached_property
 
 import numpy as np
 
-from formation_envs.constraints import KINDS, Angle, Bearing, Displacement, members
+from formation_envs.constraints import KINDS, Angle, Bearing, Displacement, gather, members
 from formation_envs.formation import Formation
 
 Array = np.ndarray
 
-SLOT_FIELDS: tuple[str, ...] = ("mask", "kind", "is_vertex", "target", "error", "r1", "w1", "r2", "w2")
+SLOT_FIELDS: tuple[str, ...] = (
+    "mask",
+    "kind",
+    "is_vertex",
+    "target",
+    "error",
+    "r1",
+    "w1",
+    "r2",
+    "w2",
+)
 _TINY = 1e-12
 
 
@@ -59,20 +69,20 @@ class ObservationLayout:
             start += self.width(name)
         return out
 
-    @property
+    @cached_property
     def slot_size(self) -> int:
         return sum(self.width(n) for n in SLOT_FIELDS)
 
-    @property
+    @cached_property
     def velocity_error(self) -> slice:
         """ξ_i = q̇_i − v*."""
         return slice(0, self.dim)
 
-    @property
+    @cached_property
     def slots(self) -> slice:
         return slice(self.dim, self.size)
 
-    @property
+    @cached_property
     def size(self) -> int:
         return self.dim + self.max_degree * self.slot_size
 
@@ -81,7 +91,7 @@ class ObservationLayout:
         return slice(start, start + self.slot_size)
 
     def unpack(self, obs: Array) -> dict[str, Array]:
-        """Split ``obs`` (..., size) into ``velocity_error`` (..., d) and slot fields (..., K, w)."""
+        """Split ``obs`` (..., size) into ``velocity_error`` (..., d) and slot fields (…, K, w)."""
         obs = np.asarray(obs)
         slots = obs[..., self.slots].reshape(*obs.shape[:-1], self.max_degree, self.slot_size)
         out = {"velocity_error": obs[..., self.velocity_error]}
@@ -124,10 +134,19 @@ def build_incidences(formation: Formation) -> Incidences:
                     target[:] = sign * np.asarray(c.target, dtype=float)
                 else:
                     target[0] = c.target
-            rows.append((i, slot_count[i], kind, isinstance(c, Angle) and i == c.vertex, *others,
-                         target, ci))
+            rows.append(
+                (
+                    i,
+                    slot_count[i],
+                    kind,
+                    isinstance(c, Angle) and i == c.vertex,
+                    *others,
+                    target,
+                    ci,
+                )
+            )
             slot_count[i] += 1
-    cols = list(zip(*rows))
+    cols = list(zip(*rows, strict=True))
     return Incidences(
         agent=np.array(cols[0], dtype=np.intp),
         slot=np.array(cols[1], dtype=np.intp),
@@ -144,8 +163,17 @@ def _unit(x: Array) -> Array:
     return x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), _TINY)
 
 
-def slot_error(layout_dim: int, kind: Array, is_vertex: Array, target: Array, r1: Array,
-               r2: Array) -> Array:
+def angle_error(is_vertex: Array, target: Array, r1: Array, r2: Array) -> Array:
+    """cos θ − cos θ* seen from an angle's member, batched over (…, R): at the vertex
+    cos ∠(r1, r2); otherwise the vertex sits at r1 and the angle is cos ∠(−r1, r2 − r1)."""
+    va = np.where(is_vertex[:, None], r1, -r1)
+    vb = np.where(is_vertex[:, None], r2, r2 - r1)
+    return np.sum(_unit(va) * _unit(vb), axis=-1) - target
+
+
+def slot_error(
+    layout_dim: int, kind: Array, is_vertex: Array, target: Array, r1: Array, r2: Array
+) -> Array:
     """The ``error`` field from relative measurements, batched over leading axes (…, R)."""
     err = np.zeros(r1.shape[:-1] + (layout_dim,))
     disp, dist, bear, ang = (kind == k for k in range(len(KINDS)))
@@ -153,12 +181,81 @@ def slot_error(layout_dim: int, kind: Array, is_vertex: Array, target: Array, r1
     err[..., dist, 0] = np.sum(r1**2, axis=-1)[..., dist] - target[..., dist, 0] ** 2
     err[..., bear, :] = (_unit(r1) - target)[..., bear, :]
     if np.any(ang):
-        # vertex: cos ∠(r1, r2); otherwise the vertex sits at r1: cos ∠(−r1, r2 − r1)
-        va = np.where(is_vertex[:, None], r1, -r1)
-        vb = np.where(is_vertex[:, None], r2, r2 - r1)
-        cos = np.sum(_unit(va) * _unit(vb), axis=-1)
-        err[..., ang, 0] = (cos - target[..., 0])[..., ang]
+        cos_err = angle_error(is_vertex, target[..., 0], r1, r2)
+        err[..., ang, 0] = cos_err[..., ang]
     return err
+
+
+@dataclass(frozen=True)
+class _FastPlan:
+    """Index tables for building observations slot by slot, O(B·N·K) per step.
+
+    Slot p = agent · K + slot of every agent (empty slots point at the agent itself, so their
+    relative measurements are exactly 0). Its error field is a row of the stacked per-edge
+    errors (one row per edge and group, then the angle incidence rows, then a zero row),
+    times ``err_sign`` (−1 for the head end of a displacement or bearing).
+    """
+
+    agent: Array  # (N·K,)
+    other1: Array  # (N·K,)
+    other2: Array | None  # (N·K,), None without angle constraints (r2 = w2 = 0)
+    edge_kinds: tuple[str, ...]  # edge groups, in formation.groups order
+    angle_rows: Array  # incidence rows of angle constraints (into Incidences)
+    err_index: Array  # (N·K,) row of the stacked errors
+    err_sign: Array | None  # (N·K, 1) ±1, None when all +1
+    scalar_error: bool  # only distance constraints: the error field is (e, 0, …)
+    templates: dict  # dtype -> (N, size) static part of every observation
+
+
+def _fast_plan(
+    formation: Formation, inc: Incidences, layout: ObservationLayout, static: Array
+) -> _FastPlan:
+    n, k = formation.n_agents, layout.max_degree
+    edge_kinds = tuple(kd for kd in formation.groups if kd != "angle")
+    start, offset = 0, {}
+    for kd in edge_kinds:
+        offset[kd] = start
+        start += formation.groups[kd].size
+    angle_rows = np.flatnonzero(inc.kind == KINDS.index("angle"))
+    angle_pos = {int(r): start + a for a, r in enumerate(angle_rows.tolist())}
+    zero = start + len(angle_rows)
+    position = {}  # constraint index -> position in its group
+    for order in formation._order.values():
+        for j, ci in enumerate(order.tolist()):
+            position[ci] = j
+    dest = inc.agent * k + inc.slot
+    agent = np.repeat(np.arange(n, dtype=np.intp), k)
+    other1, other2 = agent.copy(), agent.copy()
+    other1[dest], other2[dest] = inc.other1, inc.other2
+    err_index = np.full(n * k, zero, dtype=np.intp)
+    err_sign = np.ones(n * k)
+    for r in range(len(inc.agent)):  # construction only: O(R)
+        ci = int(inc.constraint[r])
+        c = formation.constraints[ci]
+        if c.kind == "angle":
+            err_index[dest[r]] = angle_pos[r]
+        else:
+            err_index[dest[r]] = offset[c.kind] + position[ci]
+            if c.kind != "distance" and inc.agent[r] == c.head:
+                err_sign[dest[r]] = -1.0
+    template = np.zeros((n, layout.size))
+    slots = template[:, layout.slots].reshape(n, k, layout.slot_size)
+    slots[inc.agent, inc.slot] = static
+    template[:, layout.slots] = slots.reshape(n, -1)
+    return _FastPlan(
+        agent=agent,
+        other1=other1,
+        other2=other2 if len(angle_rows) else None,
+        edge_kinds=edge_kinds,
+        angle_rows=angle_rows,
+        err_index=err_index,
+        err_sign=None if np.all(err_sign == 1.0) else err_sign[:, None],
+        scalar_error=set(formation.groups) == {"distance"},
+        templates={
+            np.dtype(np.float64): template,
+            np.dtype(np.float32): template.astype(np.float32),
+        },
+    )
 
 
 class ObservationBuilder:
@@ -178,19 +275,113 @@ class ObservationBuilder:
         static[:, off["target"]] = inc.target
         self._static = static
 
+        self._plan = _fast_plan(formation, self.inc, self.layout, static)
+
     def relative(self, q: Array, qdot: Array) -> tuple[Array, Array, Array, Array]:
         """r1, w1, r2, w2 per incidence row, each (B, R, d)."""
         inc = self.inc
-        qa, va = q[:, inc.agent], qdot[:, inc.agent]
-        return (q[:, inc.other1] - qa, qdot[:, inc.other1] - va,
-                q[:, inc.other2] - qa, qdot[:, inc.other2] - va)
+        qa, va = gather(q, inc.agent), gather(qdot, inc.agent)
+        return (
+            gather(q, inc.other1) - qa,
+            gather(qdot, inc.other1) - va,
+            gather(q, inc.other2) - qa,
+            gather(qdot, inc.other2) - va,
+        )
 
-    def build(self, q: Array, qdot: Array, target_velocity: Array,
-              relative: tuple[Array, Array, Array, Array] | None = None) -> Array:
+    def build(
+        self,
+        q: Array,
+        qdot: Array,
+        target_velocity: Array,
+        relative: tuple[Array, Array, Array, Array] | None = None,
+        dtype: np.dtype | type = np.float64,
+    ) -> Array:
         """Observations (B, N, size) from true or perturbed measurements.
 
         ``relative`` optionally replaces the measured (r1, w1, r2, w2), e.g. with noise added.
+        ``dtype``: of the result (computed in float64 either way).
         """
+        if relative is not None:
+            return self.build_generic(q, qdot, target_velocity, relative).astype(dtype, copy=False)
+        groups = self.formation.groups
+        errors = [groups[kind].error(q) for kind in self._plan.edge_kinds]
+        xi = qdot - target_velocity[:, None, :]
+        return self.build_from_errors(q, qdot, xi, errors, dtype)
+
+    def build_from_errors(
+        self,
+        q: Array,
+        qdot: Array,
+        xi: Array,
+        errors: list[Array],
+        dtype: np.dtype | type = np.float64,
+        out: Array | None = None,
+    ) -> Array:
+        """Observations from quantities already at hand (the simulator's step cache).
+
+        ``xi`` = q̇ − v* (B, N, d); ``errors``: the error e of every edge group, in formation
+        order. Relative measurements are gathered per slot and written straight into the
+        result; an edge's error is computed once and seen as ±e from its two ends.
+        ``out``: a C-contiguous (B, N, size) array of ``dtype`` to fill instead of a new one.
+        """
+        plan, lay = self._plan, self.layout
+        bsz, n, d = q.shape
+        k, size = lay.max_degree, lay.size
+        obs = np.empty((bsz, n, size), dtype=dtype) if out is None else out
+        obs[...] = plan.templates[np.dtype(dtype)]
+        obs[..., lay.velocity_error] = xi
+        slots = obs[..., lay.slots].reshape(bsz, n, k, lay.slot_size)
+        off = lay.slot_offsets
+        shape = (bsz, n, k, d)
+        # [r1 | w1] (and [r2 | w2]) are adjacent fields: gather the joint state [q | q̇] once
+        # per slot and write 2d contiguous numbers per slot (wide copies are the cheap ones)
+        state = np.concatenate([q, qdot], axis=-1)
+        own = gather(state, plan.agent)
+        rw1 = slice(off["r1"].start, off["w1"].stop)
+        slots[..., rw1] = (gather(state, plan.other1) - own).reshape(bsz, n, k, 2 * d)
+        if plan.other2 is not None:
+            rw2 = slice(off["r2"].start, off["w2"].stop)
+            slots[..., rw2] = (gather(state, plan.other2) - own).reshape(bsz, n, k, 2 * d)
+        err_field = slots[..., off["error"]]
+        if plan.scalar_error:  # distance only: (e, 0, …), the same at both ends
+            stacked = np.concatenate(errors + [np.zeros((bsz, 1))], axis=1)
+            err_field[..., 0] = np.take(stacked, plan.err_index, axis=1).reshape(bsz, n, k)
+            return obs
+        blocks = []
+        for e in errors:
+            if e.ndim == 2:  # distance rows: (e, 0, …)
+                field = np.zeros((*e.shape, d))
+                field[..., 0] = e
+                e = field
+            blocks.append(e)
+        if len(plan.angle_rows):
+            blocks.append(self._angle_errors(q))
+        blocks.append(np.zeros((bsz, 1, d)))
+        placed = np.take(np.concatenate(blocks, axis=1), plan.err_index, axis=1)
+        if plan.err_sign is None:
+            err_field[...] = placed.reshape(shape)
+        else:
+            np.multiply(placed.reshape(shape), plan.err_sign.reshape(n, k, 1), out=err_field)
+        return obs
+
+    def _angle_errors(self, q: Array) -> Array:
+        """The error field (cos θ − cos θ*, 0) of every angle incidence row, (B, R_angle, d)."""
+        inc, rows = self.inc, self._plan.angle_rows
+        qa = gather(q, inc.agent[rows])
+        r1 = gather(q, inc.other1[rows]) - qa
+        r2 = gather(q, inc.other2[rows]) - qa
+        err = np.zeros(r1.shape)
+        err[..., 0] = angle_error(inc.is_vertex[rows], inc.target[rows, 0], r1, r2)
+        return err
+
+    def build_generic(
+        self,
+        q: Array,
+        qdot: Array,
+        target_velocity: Array,
+        relative: tuple[Array, Array, Array, Array] | None = None,
+    ) -> Array:
+        """The reference implementation: every slot from its own relative measurements."""
         inc, lay = self.inc, self.layout
         bsz, n, d = q.shape
         r1, w1, r2, w2 = self.relative(q, qdot) if relative is None else relative

@@ -20,6 +20,8 @@ def register_all() -> None:
             register(
                 id=env_id,
                 entry_point="formation_envs.gym_env:FormationGymEnv",
+                # gym.make_vec(id, num_envs, vectorization_mode="vector_entry_point"): one engine
+                vector_entry_point="formation_envs.vector:FormationVectorEnv",
                 kwargs={"task": task},
                 disable_env_checker=False,
             )

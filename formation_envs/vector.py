@@ -1,0 +1,422 @@
+"""Vector environments: ``num_envs`` copies of a task stepped in one batched :class:`Engine` call.
+
+Two views of the same batched engine (B = ``num_envs`` copies of one configured task):
+
+* :class:`SharedPolicyVecEnv` — a stable-baselines3 ``VecEnv`` for parameter sharing: every
+  (copy c, agent i) pair is one sub-environment, index ``k = c · N + i``, with one agent's local
+  observation and one agent's force as its spaces. All agents of a copy share its reward and its
+  episode end.
+* :class:`FormationVectorEnv` — a ``gymnasium.vector.VectorEnv`` of the centralised view
+  (:class:`~formation_envs.gym_env.FormationGymEnv`): joint observation ``(N · obs_size,)`` and
+  joint action ``(N · d,)`` per copy.
+
+Both reset a finished copy in the same step (``AutoresetMode.SAME_STEP``): the returned
+observation of that copy is the first of its new episode, and the last observation of the old
+one is where each library looks for it (SB3: ``infos[k]["terminal_observation"]``; gymnasium:
+``infos["final_obs"][c]`` with ``infos["final_info"]``). A time-limit end is reported as a
+truncation (SB3: ``infos[k]["TimeLimit.truncated"] = True``), never as a termination, so
+learners bootstrap it.
+
+Seeding: copy c is seeded with ``seed + c`` and then draws every random start of its episodes
+from its own stream, so copy c of a batched run equals, exactly, a single environment
+(``<task>_v0.parallel_env`` or the gymnasium view) reset with ``seed + c`` and given the same
+actions — including across autoresets (the single env's next ``reset()`` without a seed).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from formation_envs.config import EnvConfig, make_config
+from formation_envs.engine import Engine
+from formation_envs.observation import ObservationLayout
+
+Array = np.ndarray
+
+try:  # stable-baselines3 is an optional extra ("rl")
+    from stable_baselines3.common.vec_env.base_vec_env import VecEnv as _SB3VecEnv
+except ImportError:  # pragma: no cover - exercised only without the extra
+    _SB3VecEnv = None
+
+
+def _check_num_envs(num_envs: int) -> int:
+    if isinstance(num_envs, bool) or int(num_envs) != num_envs or num_envs < 1:
+        raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
+    return int(num_envs)
+
+
+def _check_seed(seed: Any, name: str = "seed") -> int | None:
+    if seed is None:
+        return None
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+        raise ValueError(f"{name} must be a non-negative integer or None, got {seed!r}")
+    return int(seed)
+
+
+class _BatchedTask:
+    """What both vector views share: the config, the engine, spaces and per-copy seeding."""
+
+    def _setup(self, task: str, num_envs: int, env_kwargs: dict[str, Any]) -> None:
+        if "render_mode" in env_kwargs and env_kwargs["render_mode"] is not None:
+            raise ValueError("vector environments do not render; drop render_mode")
+        env_kwargs = {k: v for k, v in env_kwargs.items() if k != "render_mode"}
+        self.task = task
+        self.config: EnvConfig = make_config(task, **env_kwargs)
+        self.n_copies = _check_num_envs(num_envs)
+        self.engine = Engine(self.config, self.n_copies)
+        self.layout: ObservationLayout = self.engine.layout
+        self.n_agents = self.config.n_agents
+        self.possible_agents = [f"agent_{i}" for i in range(self.n_agents)]
+        self._pending_seeds: list[int | None] = [None] * self.n_copies
+
+    @property
+    def formation(self):
+        return self.config.formation
+
+    def agent_action_space(self, agent: str) -> spaces.Box:
+        """One agent's force space ``Box(−max_force, max_force, (d,))`` (as in the PettingZoo
+        form; lets ``baselines.PassivityController(venv, saturate=True)`` read its bounds)."""
+        if agent not in self.possible_agents:
+            raise ValueError(f"unknown agent {agent!r}; agents are {self.possible_agents}")
+        mf = self.config.max_force
+        return spaces.Box(-mf, mf, (self.config.dim,), np.float32)
+
+    @property
+    def positions(self) -> Array:
+        """True positions q of every copy, ``(B, N, d)`` (ground truth)."""
+        return self.engine.sim.q.copy()
+
+    @property
+    def velocities(self) -> Array:
+        """True velocities q̇ of every copy, ``(B, N, d)`` (ground truth)."""
+        return self.engine.sim.qdot.copy()
+
+    def _copy_seeds(self, seed: int | Sequence[int | None] | None) -> list[int | None]:
+        """``seed`` → one seed per copy: an int gives ``seed + c``, a list is taken as is."""
+        b = self.n_copies
+        if seed is None:
+            return [None] * b
+        if isinstance(seed, int | np.integer) and not isinstance(seed, bool):
+            s = _check_seed(seed)
+            return [s + c for c in range(b)]
+        seeds = list(seed)
+        if len(seeds) != b:
+            raise ValueError(f"a list of seeds must have one per copy ({b}), got {len(seeds)}")
+        return [_check_seed(s, f"seed[{c}]") for c, s in enumerate(seeds)]
+
+    def _reset_copies(
+        self, indices: Array, seeds: Sequence[int | None], positions: Array | None = None
+    ) -> Array:
+        """Reseed (where a seed is given) and reset copies ``indices``; their observations."""
+        for c, s in zip(indices.tolist(), seeds, strict=True):
+            if s is not None:
+                self.engine.seed(s, c)
+        return self.engine.reset(indices=indices, initial_positions=positions)
+
+    def _check_options(self, options: dict[str, Any] | None, allowed: set[str]) -> dict:
+        options = dict(options or {})
+        unknown = set(options) - allowed
+        if unknown:
+            raise ValueError(f"unknown reset options {sorted(unknown)}; allowed: {sorted(allowed)}")
+        return options
+
+
+# ============================================================================================
+# stable-baselines3: one sub-environment per (copy, agent), for parameter sharing
+# ============================================================================================
+
+_SB3Base = _SB3VecEnv if _SB3VecEnv is not None else object
+
+
+class SharedPolicyVecEnv(_BatchedTask, _SB3Base):  # type: ignore[misc, valid-type]
+    """B copies × N agents as one SB3 ``VecEnv`` of ``B · N`` sub-environments.
+
+    Sub-environment ``k = c · N + i`` is agent i of copy c. Observation space: one agent's local
+    observation ``Box(−inf, inf, (obs_size,), float32)`` (named slices: ``venv.layout``);
+    action space: one agent's force ``Box(−max_force, max_force, (d,), float32)``. All copies
+    are stepped in one :meth:`Engine.step` call; a finished copy is reset in the same step
+    (its agents' ``infos[k]["terminal_observation"]`` hold their last observations), and a
+    time-limit end sets ``infos[k]["TimeLimit.truncated"] = True``. Every ``infos[k]`` also
+    holds the engine's info keys for copy c. ``"episode"`` statistics: wrap in ``VecMonitor``.
+
+    Args:
+        task: task name (``"distance"`` …).
+        num_envs: number of formation copies B (the VecEnv has ``B · N`` sub-environments).
+        seed: copy c is seeded with ``seed + c`` at the first :meth:`reset`.
+        **env_kwargs: the task's keyword arguments (as for ``<task>_v0.parallel_env``).
+    """
+
+    def __init__(
+        self, task: str, num_envs: int, seed: int | None = None, **env_kwargs: Any
+    ) -> None:
+        if _SB3VecEnv is None:  # pragma: no cover
+            raise ImportError(
+                "SharedPolicyVecEnv needs stable-baselines3: pip install 'formation-envs[rl]'"
+            )
+        self._setup(task, num_envs, env_kwargs)
+        self.render_mode = None
+        cfg, n = self.config, self.n_agents
+        obs_space = spaces.Box(-np.inf, np.inf, (self.layout.size,), np.float32)
+        act_space = spaces.Box(-cfg.max_force, cfg.max_force, (cfg.dim,), np.float32)
+        _SB3VecEnv.__init__(self, self.n_copies * n, obs_space, act_space)
+        self._actions: Array | None = None
+        self._copy_of = np.repeat(np.arange(self.n_copies), n)  # sub-env k -> copy c
+        if seed is not None:
+            self.seed(seed)
+
+    # ---------------------------------------------------------------- seeding / reset
+    def seed(self, seed: int | None = None) -> list[int | None]:
+        """Seed copy c with ``seed + c`` at the next :meth:`reset` (SB3 semantics); returns the
+        seed of every sub-environment (the agents of a copy share its seed)."""
+        if seed is None:
+            seed = int(np.random.default_rng().integers(0, np.iinfo(np.uint32).max))
+        self._pending_seeds = self._copy_seeds(seed)
+        self._seeds = [self._pending_seeds[c] for c in self._copy_of.tolist()]
+        return list(self._seeds)
+
+    def reset(self) -> Array:
+        """Reset every copy; observations ``(B · N, obs_size)`` float32.
+
+        Options set with ``set_options`` are read per copy from its agent-0 sub-environment:
+        ``initial_positions`` (N, d) is the only one.
+        """
+        options = [
+            self._check_options(self._options[c * self.n_agents], {"initial_positions"})
+            for c in range(self.n_copies)
+        ]
+        seeds = self._pending_seeds
+        fixed = [c for c, o in enumerate(options) if "initial_positions" in o]
+        free = np.array([c for c in range(self.n_copies) if c not in set(fixed)], dtype=np.intp)
+        obs = np.empty((self.n_copies, self.n_agents, self.layout.size), dtype=np.float32)
+        if free.size:
+            obs[free] = self._reset_copies(free, [seeds[c] for c in free.tolist()])
+        for c in fixed:
+            idx = np.array([c], dtype=np.intp)
+            obs[c] = self._reset_copies(idx, [seeds[c]], options[c]["initial_positions"])[0]
+        self._pending_seeds = [None] * self.n_copies
+        self._reset_seeds()
+        self._reset_options()
+        info = self.engine.infos()
+        self.reset_infos = self._info_dicts(info)
+        return obs.reshape(self.num_envs, -1)
+
+    # ---------------------------------------------------------------- step
+    def step_async(self, actions: Array) -> None:
+        self._actions = actions
+
+    def step_wait(self):
+        if self._actions is None:
+            raise RuntimeError("step_wait() called without step_async()")
+        n, d = self.n_agents, self.config.dim
+        actions = np.asarray(self._actions, dtype=float)
+        self._actions = None
+        if actions.shape != (self.num_envs, d):
+            raise ValueError(
+                f"actions must have shape ({self.num_envs}, {d}) (one force per sub-env), "
+                f"got {actions.shape}"
+            )
+        res = self.engine.step(actions.reshape(self.n_copies, n, d))
+        done = res.terminated | res.truncated
+        obs = res.observations
+        infos = self._info_dicts(res.infos)
+        trunc = res.truncated.tolist()
+        for c in np.flatnonzero(done).tolist():
+            for i in range(n):  # bookkeeping for finished copies only, not physics
+                info = infos[c * n + i]
+                info["terminal_observation"] = obs[c, i].copy()
+                info["TimeLimit.truncated"] = trunc[c]
+        if done.any():  # terminal observations are copied out above; reset in the same step
+            self.engine.reset(indices=np.flatnonzero(done))
+            obs = self.engine.last_obs  # a fresh array: the step's, with the new starts' rows
+        rewards = np.repeat(res.rewards, n)
+        return obs.reshape(self.num_envs, -1), rewards, np.repeat(done, n), infos
+
+    def _info_dicts(self, info: dict[str, Array]) -> list[dict[str, Any]]:
+        """Per sub-environment info dicts: copy c's engine infos for each of its agents."""
+        keys = list(info)
+        rows = zip(*(np.asarray(info[k], dtype=float).tolist() for k in keys), strict=True)
+        per_copy = [dict(zip(keys, vals, strict=True)) for vals in rows]
+        n = self.n_agents
+        return [dict(per_copy[c]) for c in range(self.n_copies) for _ in range(n)]
+
+    # ---------------------------------------------------------------- VecEnv plumbing
+    def close(self) -> None:
+        pass
+
+    def get_images(self) -> Sequence[Array | None]:
+        return [None] * self.num_envs
+
+    def get_attr(self, attr_name: str, indices=None) -> list[Any]:
+        """The attribute of the shared batched env, once per requested sub-environment."""
+        value = getattr(self, attr_name)
+        return [value for _ in self._get_indices(indices)]
+
+    def set_attr(self, attr_name: str, value: Any, indices=None) -> None:
+        """Set an attribute of the shared env; all sub-environments share it, so ``indices``
+        must select all of them."""
+        chosen = list(self._get_indices(indices))
+        if sorted(chosen) != list(range(self.num_envs)):
+            raise ValueError(
+                "SharedPolicyVecEnv sub-environments share one batched env: set_attr applies to "
+                "all of them; call it with indices=None"
+            )
+        setattr(self, attr_name, value)
+
+    def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs) -> list:
+        """Call a method of the shared env once; its result is repeated per sub-environment."""
+        chosen = list(self._get_indices(indices))
+        result = getattr(self, method_name)(*method_args, **method_kwargs)
+        return [result for _ in chosen]
+
+    def env_is_wrapped(self, wrapper_class, indices=None) -> list[bool]:
+        return [False for _ in self._get_indices(indices)]
+
+    def copy_view(self, flat: Array) -> Array:
+        """``(B · N, …)`` per sub-environment → ``(B, N, …)`` per copy (e.g. for a baseline)."""
+        flat = np.asarray(flat)
+        return flat.reshape(self.n_copies, self.n_agents, *flat.shape[1:])
+
+
+# ============================================================================================
+# gymnasium: the centralised view of B copies
+# ============================================================================================
+
+
+class FormationVectorEnv(_BatchedTask, VectorEnv):
+    """B copies of the centralised view as one ``gymnasium.vector.VectorEnv``.
+
+    ``single_observation_space``: ``Box(−inf, inf, (N · obs_size,), float32)`` (agents' local
+    observations stacked, as :class:`~formation_envs.gym_env.FormationGymEnv`);
+    ``single_action_space``: ``Box(−max_force, max_force, (N · d,), float32)``.
+    ``metadata["autoreset_mode"] = AutoresetMode.SAME_STEP``: a copy that ends is reset in the
+    same step; ``infos["final_obs"]`` (object array, ``None`` for copies that did not end) holds
+    its last observation and ``infos["final_info"]`` its last infos, with gymnasium's ``_key``
+    masks. The step infos of a reset copy are those of its new episode's start, as in
+    ``SyncVectorEnv``.
+
+    Args:
+        task: task name; num_envs: B; seed: copy c is seeded with ``seed + c`` at the first
+        :meth:`reset` (unless ``reset`` is given a seed); **env_kwargs: the task's arguments.
+    """
+
+    metadata: dict[str, Any] = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
+
+    def __init__(
+        self, task: str, num_envs: int, seed: int | None = None, **env_kwargs: Any
+    ) -> None:
+        self._setup(task, num_envs, env_kwargs)
+        self.num_envs = self.n_copies
+        cfg, n = self.config, self.n_agents
+        self.single_observation_space = spaces.Box(
+            -np.inf, np.inf, (n * self.layout.size,), np.float32
+        )
+        mf = cfg.max_force
+        self.single_action_space = spaces.Box(-mf, mf, (n * cfg.dim,), np.float32)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self.metadata = {**type(self).metadata}
+        self.render_mode = None
+        if seed is not None:
+            self._pending_seeds = self._copy_seeds(_check_seed(seed))
+
+    def reset(
+        self,
+        *,
+        seed: int | Sequence[int | None] | None = None,
+        options: dict[str, Any] | None = None,
+    ) -> tuple[Array, dict[str, Any]]:
+        """Reset all copies (or ``options["reset_mask"]``'s); seed: int → ``seed + c``, or one
+        per copy. ``options["initial_positions"]`` (N, d) fixes the start of the reset copies.
+        """
+        options = self._check_options(options, {"reset_mask", "initial_positions"})
+        if seed is not None:
+            super().reset(seed=seed if isinstance(seed, int | np.integer) else None)
+            seeds = self._copy_seeds(seed)
+        else:
+            seeds = self._pending_seeds
+        self._pending_seeds = [None] * self.n_copies
+        mask = options.get("reset_mask")
+        if mask is None:
+            mask = np.ones(self.n_copies, dtype=bool)
+        else:
+            mask = np.asarray(mask)
+            if mask.dtype != np.bool_ or mask.shape != (self.n_copies,) or not mask.any():
+                raise ValueError(
+                    f"options['reset_mask'] must be a bool array of shape ({self.n_copies},) "
+                    "with at least one True"
+                )
+        idx = np.flatnonzero(mask)
+        obs = self._reset_copies(
+            idx, [seeds[c] for c in idx.tolist()], options.get("initial_positions")
+        )
+        info = self._masked(self.engine.infos(), mask)
+        if mask.all():
+            return obs.reshape(self.n_copies, -1), info
+        out = self.engine.last_obs.reshape(self.n_copies, -1).copy()
+        return out, info
+
+    def step(self, actions: Array) -> tuple[Array, Array, Array, Array, dict[str, Any]]:
+        n, d, b = self.n_agents, self.config.dim, self.n_copies
+        actions = np.asarray(actions, dtype=float)
+        if actions.shape != (b, n * d):
+            raise ValueError(f"actions must have shape ({b}, {n * d}), got {actions.shape}")
+        res = self.engine.step(actions.reshape(b, n, d))
+        done = res.terminated | res.truncated
+        obs = res.observations.reshape(b, -1)
+        infos = dict(res.infos)
+        if done.any():
+            idx = np.flatnonzero(done)
+            final_obs = np.full(b, None, dtype=object)
+            for c in idx.tolist():
+                final_obs[c] = obs[c].copy()
+            infos = self._masked(res.infos, np.ones(b, dtype=bool))
+            infos["final_obs"] = final_obs
+            infos["_final_obs"] = done.copy()
+            infos["final_info"] = self._masked(res.infos, done)
+            infos["_final_info"] = done.copy()
+            self.engine.reset(indices=idx)
+            obs = self.engine.last_obs.reshape(b, -1)  # fresh: the step's, new starts' rows
+            start = self.engine.infos()
+            for k, v in start.items():  # a reset copy reports its new episode's start
+                if k in infos:
+                    infos[k][idx] = np.asarray(v)[idx]
+            return obs, res.rewards, res.terminated, res.truncated, infos
+        return obs, res.rewards, res.terminated, res.truncated, self._masked(infos, None)
+
+    @staticmethod
+    def _masked(info: dict[str, Array], mask: Array | None) -> dict[str, Any]:
+        """gymnasium's vector info layout: ``key`` → array, ``_key`` → which copies have it."""
+        out: dict[str, Any] = {}
+        for k, v in info.items():
+            v = np.asarray(v)
+            if mask is None:  # every copy has it: the engine's fresh arrays, one shared mask
+                out[k] = v
+                out[f"_{k}"] = np.ones(v.shape[0], dtype=bool)
+            else:
+                rows = mask.reshape(-1, *([1] * (v.ndim - 1)))  # per-copy, any trailing shape
+                out[k] = np.where(rows, v, np.zeros_like(v))
+                out[f"_{k}"] = mask.copy()
+        return out
+
+    def render(self):
+        raise NotImplementedError("vector environments do not render; use a single env")
+
+
+def make_vector_env(
+    task: str,
+    num_envs: int,
+    seed: int | None = None,
+    *,
+    shared_policy: bool = False,
+    **env_kwargs: Any,
+) -> FormationVectorEnv | SharedPolicyVecEnv:
+    """A batched env of ``num_envs`` copies: gymnasium's centralised :class:`FormationVectorEnv`
+    (default) or, with ``shared_policy=True``, SB3's per-agent :class:`SharedPolicyVecEnv`."""
+    cls = SharedPolicyVecEnv if shared_policy else FormationVectorEnv
+    return cls(task, num_envs, seed=seed, **env_kwargs)
