@@ -25,6 +25,12 @@ Array = np.ndarray
 #: Below this length an edge has no defined bearing (and a vertex no defined angle).
 _TINY = 1e-12
 
+try:  # ``np.einsum`` without its Python wrapper: with ``optimize=False`` (the default) the
+    # wrapper calls exactly this, so the numbers are the same; it saves ~1 µs per call (H6)
+    from numpy._core.multiarray import c_einsum as einsum
+except ImportError:  # pragma: no cover - other numpy layouts
+    einsum = np.einsum
+
 
 @dataclass(frozen=True)
 class Displacement:
@@ -98,7 +104,7 @@ def scatter_add(values: Array, index: Array, n_agents: int) -> Array:
 
 
 def _norm(x: Array) -> Array:
-    return np.sqrt(np.einsum("...i,...i->...", x, x))
+    return np.sqrt(einsum("...i,...i->...", x, x))
 
 
 def row_sum(x: Array) -> Array:
@@ -106,7 +112,7 @@ def row_sum(x: Array) -> Array:
     right, so for many short rows adding column by column gives the same numbers, faster."""
     bsz, k = x.shape
     if bsz < 64 or not 1 < k < 8:
-        return x.sum(axis=1)
+        return np.add.reduce(x, axis=1)  # = x.sum(axis=1), without the method's wrapper
     out = x[:, 0] + x[:, 1]
     for j in range(2, k):  # fewer than 8 columns, each vectorised over the batch
         out += x[:, j]
@@ -122,7 +128,7 @@ def gather(q: Array, index: Array) -> Array:
 
 def _project(s: Array, x: Array) -> Array:
     """``P_s x = x − s (sᵀx)`` for batched unit vectors ``s``."""
-    return x - s * np.einsum("...i,...i->...", s, x)[..., None]
+    return x - s * einsum("...i,...i->...", s, x)[..., None]
 
 
 # --------------------------------------------------------------------------------------------
@@ -160,7 +166,7 @@ class EdgeGroup:
         if self.kind == "displacement":
             return z - self.target
         if self.kind == "distance":
-            return (np.einsum("bei,bei->be", z, z) if z2 is None else z2) - self._target_sq
+            return (einsum("bei,bei->be", z, z) if z2 is None else z2) - self._target_sq
         return (
             z / np.maximum(_norm(z) if z2 is None else np.sqrt(z2), _TINY)[..., None] - self.target
         )
@@ -186,7 +192,7 @@ class EdgeGroup:
         if self.kind == "displacement":
             return zdot
         if self.kind == "distance":
-            return np.einsum("bei,bei->be", z, zdot)
+            return einsum("bei,bei->be", z, zdot)
         r = np.maximum(_norm(z), _TINY)
         return _project(z / r[..., None], zdot) / r[..., None]
 
@@ -260,7 +266,7 @@ class AngleGroup:
     def cosine(self, q: Array) -> Array:
         """cos θ_l = s_abᵀ s_ac, shape (B, M)."""
         sab, sac, *_ = self._geometry(q)
-        return np.einsum("bmi,bmi->bm", sab, sac)
+        return einsum("bmi,bmi->bm", sab, sac)
 
     def error(self, q: Array) -> Array:
         """e_l = cos θ_l − cos θ_l*, shape (B, M)."""
@@ -282,7 +288,7 @@ class AngleGroup:
         """R^a q̇ = g_b·(q̇_b − q̇_a) + g_c·(q̇_c − q̇_a), shape (B, M)."""
         *_, gb, gc = self._geometry(q)
         va = gather(qdot, self.vertex)
-        return np.einsum("bmi,bmi->bm", gb, gather(qdot, self.b) - va) + np.einsum(
+        return einsum("bmi,bmi->bm", gb, gather(qdot, self.b) - va) + einsum(
             "bmi,bmi->bm", gc, gather(qdot, self.c) - va
         )
 

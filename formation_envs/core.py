@@ -11,10 +11,12 @@ the observations of the same state (a cache that any outside access to ``q``, ``
 
 from __future__ import annotations
 
+from functools import partial
+
 import numpy as np
 from scipy.spatial import cKDTree
 
-from formation_envs.constraints import EdgeGroup, gather, row_sum
+from formation_envs.constraints import EdgeGroup, einsum, gather, row_sum
 from formation_envs.dynamics import ZOHCoefficients, zoh_apply
 from formation_envs.formation import Formation
 from formation_envs.observation import ObservationBuilder
@@ -29,9 +31,12 @@ KDTREE_MIN_AGENTS = 128
 #: Observations of large batches are built this many bytes (of float64 rows) at a time.
 OBS_CHUNK_BYTES = 1 << 19
 
+#: ``x.all()`` over the whole array, without the method's Python-level dispatch.
+_all = partial(np.logical_and.reduce, axis=None)
+
 
 def _sq_norm(x: Array) -> Array:
-    return np.einsum("bpi,bpi->bp", x, x)
+    return einsum("bpi,bpi->bp", x, x)
 
 
 def row_min(x: Array) -> Array:
@@ -39,7 +44,7 @@ def row_min(x: Array) -> Array:
     over a short inner axis costs ~10 ns per element; this is exact, min has no rounding)."""
     bsz, k = x.shape
     if bsz < 64 or k > 16:
-        return x.min(axis=1)
+        return np.minimum.reduce(x, axis=1)  # = x.min(axis=1), without the method's wrapper
     out = x[:, 0].copy()
     for j in range(1, k):  # K ≤ 16 columns, each vectorised over the batch
         np.minimum(out, x[:, j], out=out)
@@ -50,7 +55,7 @@ def row_max(x: Array) -> Array:
     """``x.max(axis=1)`` for (B, K); see :func:`row_min`."""
     bsz, k = x.shape
     if bsz < 64 or k > 16:
-        return x.max(axis=1)
+        return np.maximum.reduce(x, axis=1)
     out = x[:, 0].copy()
     for j in range(1, k):
         np.maximum(out, x[:, j], out=out)
@@ -111,8 +116,11 @@ class _Measured:
 
     @_lazy
     def energy(self) -> Array:
-        groups = self.sim.formation.groups
-        return sum(groups[k].energy_from(e) for k, e in self.errors.items())
+        groups, total = self.sim.formation.groups, None
+        for k, e in self.errors.items():  # no sum(): its 0 + array is one more pass
+            part = groups[k].energy_from(e)
+            total = part if total is None else total + part
+        return total
 
     @_lazy
     def hamiltonian(self) -> Array:
@@ -346,10 +354,14 @@ class FormationSim:
         and angles become undefined (the termination test)."""
         return np.sqrt(self._m.min_constraint_sq)
 
+    def all_finite(self) -> bool:
+        """Whether q and q̇ of every copy are finite (one pass each)."""
+        return bool(_all(np.isfinite(self._q)) and _all(np.isfinite(self._qdot)))
+
     def is_finite(self) -> Array:
         """(B,) bool: copies whose q and q̇ are finite."""
         q, qdot = self._q, self._qdot
-        if np.isfinite(q).all() and np.isfinite(qdot).all():  # the usual case: one pass each
+        if self.all_finite():  # the usual case
             return np.ones(q.shape[0], dtype=bool)
         return np.all(np.isfinite(q), axis=(1, 2)) & np.all(np.isfinite(qdot), axis=(1, 2))
 

@@ -10,14 +10,20 @@ so every form gets them; with all of them off the engine runs exactly the nomina
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 
 from formation_envs.config import EnvConfig, check_positions, sample_start
+from formation_envs.constraints import einsum
 from formation_envs.core import FormationSim
 from formation_envs.perturbations import Perturbations
 
 Array = np.ndarray
+
+#: ``x.all()`` over the whole array without the method's Python-level dispatch (H6: a
+#: reduction costs microseconds at batch 1, and a step runs several).
+_all = partial(np.logical_and.reduce, axis=None)
 
 INFO_KEYS: tuple[str, ...] = (
     "hamiltonian",
@@ -131,54 +137,63 @@ class Engine:
         shape = (self.num_envs, cfg.n_agents, cfg.dim)
         if force.shape != shape:
             raise ValueError(f"force must have shape {shape}, got {force.shape}")
+        bound = cfg.max_force * (1 + 1e-6)
+        # one pass in the usual case: NaN compares False, so this also rejects NaN and ±inf
+        if _all(np.abs(force) <= bound):
+            return force
         bad = ~np.isfinite(force)
         if bad.any():
             b, i, _ = np.argwhere(bad)[0]
             raise ValueError(f"action of agent_{i} (copy {b}) is not finite: NaN or inf")
-        over = np.abs(force) > cfg.max_force * (1 + 1e-6)
-        if over.any():
-            b, i, _ = np.argwhere(over)[0]
-            raise ValueError(
-                f"action of agent_{i} (copy {b}) = {force[b, i]} exceeds the action space "
-                f"bound ±{cfg.max_force}"
-            )
-        return force
+        b, i, _ = np.argwhere(np.abs(force) > bound)[0]
+        raise ValueError(
+            f"action of agent_{i} (copy {b}) = {force[b, i]} exceeds the action space "
+            f"bound ±{cfg.max_force}"
+        )
 
     def step(self, force: Array) -> StepResult:
         """Apply a validated force (B, N, d) for one control period, in every copy."""
         cfg = self.config
         force = self.check_force(force)
-        q_prev, qdot_prev = self.sim.q, self.sim.qdot
+        sim = self.sim
+        q_prev, qdot_prev = sim.q, sim.qdot
         pert = self.perturb
         if pert is None:
             applied = force
-            self.sim.step(force)
+            sim.step(force)
         else:  # actuators (saturation, failure), then the plant with the disturbance
             applied, self.saturated = pert.actuate(force, self.steps)
             cond = self.config.conditions
-            self.sim.step(applied + pert.disturbance if cond.disturbed else applied)
+            sim.step(applied + pert.disturbance if cond.disturbed else applied)
         self.steps += 1
         self.last_force = force
         self.applied_force = applied
-        effort = np.einsum("bni,bni->b", applied, applied)
-        finite = self.sim.is_finite()
-        if not finite.all():  # freeze broken copies at their last finite state: no NaN leaks
-            self.sim.q[~finite] = q_prev[~finite]
-            self.sim.qdot[~finite] = qdot_prev[~finite]
+        effort = einsum("bni,bni->b", applied, applied)
+        all_finite = sim.all_finite()
+        finite = None  # (B,) bool, built only when some copy is broken (the rare path)
+        if not all_finite:  # freeze broken copies at their last finite state: no NaN leaks
+            finite = sim.is_finite()
+            sim.q[~finite] = q_prev[~finite]
+            sim.qdot[~finite] = qdot_prev[~finite]
         if pert is not None:
-            pert.advance(self.sim, self.rngs)
+            pert.advance(sim, self.rngs)
         infos = self.infos(effort)
-        finite &= np.isfinite(infos["hamiltonian"])
+        hamiltonian = infos["hamiltonian"]
         with np.errstate(over="ignore"):  # a finite float64 state can overflow float32
             obs = self.observations()  # with conditions: delayed, noisy, failure-masked
-        if not np.isfinite(obs).all():  # rare; the per-copy test only then (H4: half the cost)
+        if all_finite and _all(np.isfinite(hamiltonian)) and _all(np.isfinite(obs)):
+            # the usual case: every copy is finite, no masking needed (same numbers)
+            rewards = -cfg.dt * (hamiltonian + cfg.effort_weight * effort)
+            terminated = infos["min_constraint_distance"] < cfg.collision_radius
+        else:
+            if finite is None:
+                finite = np.ones(self.num_envs, dtype=bool)
+            finite &= np.isfinite(hamiltonian)
             finite &= np.all(np.isfinite(obs), axis=(1, 2))
-        rewards = np.where(
-            finite, -cfg.dt * (infos["hamiltonian"] + cfg.effort_weight * effort), 0.0
-        )
-        obs[~finite] = self.last_obs[~finite]
+            rewards = np.where(finite, -cfg.dt * (hamiltonian + cfg.effort_weight * effort), 0.0)
+            obs[~finite] = self.last_obs[~finite]
+            terminated = (infos["min_constraint_distance"] < cfg.collision_radius) | ~finite
         self.last_obs = obs
-        terminated = (infos["min_constraint_distance"] < cfg.collision_radius) | ~finite
         truncated = ~terminated & (self.steps >= cfg.max_steps)
         return StepResult(obs, rewards, terminated, truncated, infos)
 

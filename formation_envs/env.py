@@ -168,12 +168,13 @@ class FormationParallelEnv(ParallelEnv):
             raise RuntimeError("step() called on a finished episode; call reset() first")
         result = self.engine.step(self._force(actions)[None])
         obs = self._per_agent(result.observations[0])
-        reward = float(result.rewards[0])
-        rewards = {a: reward for a in self.agents}
-        terms = {a: bool(result.terminated[0]) for a in self.agents}
-        truncs = {a: bool(result.truncated[0]) for a in self.agents}
+        agents = self.agents
+        rewards = dict.fromkeys(agents, float(result.rewards[0]))
+        terminated, truncated = bool(result.terminated[0]), bool(result.truncated[0])
+        terms = dict.fromkeys(agents, terminated)
+        truncs = dict.fromkeys(agents, truncated)
         infos = self._infos(result.infos)
-        if result.terminated[0] or result.truncated[0]:
+        if terminated or truncated:
             self.agents = []
         elif self._removes:  # a removed agent is terminated in the step it fails, then leaves
             alive = set(self._alive_agents())
@@ -213,12 +214,19 @@ class FormationParallelEnv(ParallelEnv):
         cfg = self.config
         if not isinstance(actions, dict):
             raise ValueError(f"actions must be a dict agent -> force, got {type(actions).__name__}")
-        missing = [a for a in self.agents if a not in actions]
-        extra = [a for a in actions if a not in self.agents]
-        if missing or extra:
+        if len(actions) != len(self.agents) or not all(a in actions for a in self.agents):
+            missing = [a for a in self.agents if a not in actions]
+            extra = [a for a in actions if a not in self.agents]
             raise ValueError(
                 f"actions must name every live agent: missing {missing}, extra {extra}"
             )
+        if len(self.agents) == cfg.n_agents:  # all agents live: stack in agent order
+            try:
+                force = np.array([actions[a] for a in self.possible_agents], dtype=float)
+            except (ValueError, TypeError):  # the loop below names the culprit
+                force = None
+            if force is not None and force.shape == (cfg.n_agents, cfg.dim):
+                return force
         force = np.zeros((cfg.n_agents, cfg.dim))
         for a in self.agents:  # dict → array: O(N) bookkeeping, not physics
             u = np.asarray(actions[a], dtype=float)
@@ -241,7 +249,7 @@ class FormationParallelEnv(ParallelEnv):
 
     def _infos(self, infos: dict[str, Array]) -> dict[str, dict]:
         info = {k: float(v[0]) for k, v in infos.items()}
-        out = {a: dict(info) for a in self.agents}
+        out = {a: info.copy() for a in self.agents}
         cond = self.config.conditions
         if cond.saturates or cond.fails:  # per-agent actuator and failure state
             eng = self.engine
