@@ -2,10 +2,12 @@
 
 Description
 -----------
-    Each constraint fixes the angle θ_l at a vertex agent between two others, through
-    e_l = cos θ_l − cos θ_l* with energy ½e_l². Invariant to similarities; d = 2 only.
-    Every agent also tracks the common velocity v*. Presets: ``preset="paper"``: example 4 on two triangles (1,2,3), (1,3,4) (the paper's Fig. 9 is
-    missing; the choice is documented in docs/paper_choices.md).
+    Each constraint fixes the angle θ_l at a vertex agent between two others, through e_l = cos
+    θ_l − cos θ_l* with energy ½e_l². Invariant to similarities; d = 2 only. Every agent also
+    tracks the common velocity v*.
+
+    Presets: ``preset="paper"``: example 4 on two triangles (1,2,3), (1,3,4) (the paper's Fig. 9
+    is missing; the choice is documented in docs/paper_choices.md).
 
 Action Space / Observation Space / Rewards / Starting State / Episode End / Arguments
 -----------------------------------------------------------------------------------

@@ -2,9 +2,11 @@
 
 Description
 -----------
-    Each constraint fixes s_j = unit(q_head − q_tail) → s_j*. The error e_j = s_j − s_j* has energy
-    ½|e_j|². Invariant to translation and scaling; must be infinitesimally bearing rigid.
-    Every agent also tracks the common velocity v*. Presets: ``preset="paper"``: example 3 on graph B3.
+    Each constraint fixes s_j = unit(q_head − q_tail) → s_j*. The error e_j = s_j − s_j* has
+    energy ½|e_j|². Invariant to translation and scaling; must be infinitesimally bearing rigid.
+    Every agent also tracks the common velocity v*.
+
+    Presets: ``preset="paper"``: example 3 on graph B3.
 
 Action Space / Observation Space / Rewards / Starting State / Episode End / Arguments
 -----------------------------------------------------------------------------------

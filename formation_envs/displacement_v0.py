@@ -2,9 +2,11 @@
 
 Description
 -----------
-    Each constraint fixes a relative position z_j = q_head − q_tail → z_j*. The error z̄_j = z_j − z_j*
-    has energy ½|z̄_j|². Invariant to translations only.
-    Every agent also tracks the common velocity v*. Presets: ``preset="paper"``: example 1 on the cyclic ring (1→2, 2→3, 3→4, 4→1);
+    Each constraint fixes a relative position z_j = q_head − q_tail → z_j*. The error z̄_j = z_j
+    − z_j* has energy ½|z̄_j|². Invariant to translations only. Every agent also tracks the
+    common velocity v*.
+
+    Presets: ``preset="paper"``: example 1 on the cyclic ring (1→2, 2→3, 3→4, 4→1);
     ``preset="paper_line"``: example 1 on the acyclic line. Default shape: the ring.
 
 Action Space / Observation Space / Rewards / Starting State / Episode End / Arguments

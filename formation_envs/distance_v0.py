@@ -2,10 +2,12 @@
 
 Description
 -----------
-    Each constraint fixes |q_head − q_tail| → d_j*. The error e_j = |z_j|² − d_j*² has energy ¼e_j².
-    Invariant to rigid motions; the formation must be infinitesimally distance rigid.
-    Every agent also tracks the common velocity v*. Presets: ``preset="paper"``: example 2 on graph B3 with sides √2 and diagonal 2 (the printed √2/2
-    cannot be realised: SPEC §4.2).
+    Each constraint fixes |q_head − q_tail| → d_j*. The error e_j = |z_j|² − d_j*² has energy
+    ¼e_j². Invariant to rigid motions; the formation must be infinitesimally distance rigid.
+    Every agent also tracks the common velocity v*.
+
+    Presets: ``preset="paper"``: example 2 on graph B3 with sides √2 and diagonal 2 (the printed
+    √2/2 cannot be realised: SPEC §4.2).
 
 Action Space / Observation Space / Rewards / Starting State / Episode End / Arguments
 -----------------------------------------------------------------------------------

@@ -79,7 +79,7 @@ class FormationRenderer:
         ax.scatter(*ghost.T, s=60, facecolors="none", edgecolors="0.7", zorder=1)
         err = f.constraint_errors(np.asarray(positions))[0]
         scale = max(float(err.max()), 1e-9)
-        for c, e in zip(f.constraints, err):
+        for c, e in zip(f.constraints, err, strict=True):
             legs = [(c.vertex, c.b), (c.vertex, c.c)] if c.kind == "angle" else [(c.tail, c.head)]
             for i, j in legs:
                 ax.plot(*q[[i, j]].T, color=self._cmap(min(e / scale, 1.0)), lw=2.0, zorder=2)

@@ -85,12 +85,12 @@ _B3 = ((0, 1), (1, 2), (2, 3), (3, 0), (3, 1))
 def _distance_b3() -> Formation:
     # Erratum (SPEC §4.2): the printed sides √2/2 with diagonal 2 cannot be realised.
     targets = (_R2, _R2, _R2, _R2, 2.0)
-    return Formation(4, 2, [Distance(t, h, d) for (t, h), d in zip(_B3, targets)])
+    return Formation(4, 2, [Distance(t, h, d) for (t, h), d in zip(_B3, targets, strict=True)])
 
 
 def _bearing_b3() -> Formation:
     targets = ((-_S, _S), (_S, _S), (_S, -_S), (-_S, -_S), (-1.0, 0.0))
-    return Formation(4, 2, [Bearing(t, h, s) for (t, h), s in zip(_B3, targets)])
+    return Formation(4, 2, [Bearing(t, h, s) for (t, h), s in zip(_B3, targets, strict=True)])
 
 
 def _angle_two_triangles() -> Formation:
