@@ -17,6 +17,7 @@ from pettingzoo.utils.conversions import parallel_to_aec, parallel_to_aec_wrappe
 from formation_envs.config import EnvConfig, make_config
 from formation_envs.engine import Engine
 from formation_envs.observation import ObservationLayout
+from formation_envs.render import RenderMixin
 
 Array = np.ndarray
 
@@ -85,7 +86,7 @@ COMMON_DOC = """
 """
 
 
-class FormationParallelEnv(ParallelEnv):
+class FormationParallelEnv(RenderMixin, ParallelEnv):
     """Formation tracking with port-Hamiltonian point masses (one of the five tasks)."""
 
     metadata: dict[str, Any] = {
@@ -188,25 +189,6 @@ class FormationParallelEnv(ParallelEnv):
 
     def state(self) -> Array:
         return self.engine.sim.global_state()[0].astype(np.float32)
-
-    def render(self):
-        if self.render_mode is None:
-            import gymnasium
-
-            gymnasium.logger.warn("render() called without a render_mode; nothing to draw")
-            return None
-        from formation_envs.render import FormationRenderer
-
-        if self._renderer is None:
-            self._renderer = FormationRenderer(self.config.formation, self.render_mode)
-        return self._renderer.draw(
-            self.positions, self.config.target_velocity, int(self.engine.steps[0]) * self.config.dt
-        )
-
-    def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
 
     # ------------------------------------------------------------------ helpers
     def _force(self, actions: dict[str, Array]) -> Array:

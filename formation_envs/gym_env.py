@@ -26,11 +26,12 @@ from gymnasium import spaces
 
 from formation_envs.config import make_config
 from formation_envs.engine import Engine
+from formation_envs.render import RenderMixin
 
 Array = np.ndarray
 
 
-class FormationGymEnv(gym.Env):
+class FormationGymEnv(RenderMixin, gym.Env):
     """A formation task as one centralised agent (see the module docstring)."""
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 20}
@@ -89,22 +90,6 @@ class FormationGymEnv(gym.Env):
             bool(result.truncated[0]),
             self._info(result.infos),
         )
-
-    def render(self):
-        if self.render_mode is None:
-            gym.logger.warn("render() called without a render_mode; nothing to draw")
-            return None
-        from formation_envs.render import FormationRenderer
-
-        if self._renderer is None:
-            self._renderer = FormationRenderer(self.config.formation, self.render_mode)
-        t = int(self.engine.steps[0]) * self.config.dt
-        return self._renderer.draw(self.positions, self.config.target_velocity, t)
-
-    def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
 
     def _info(self, infos: dict[str, Array]) -> dict[str, Any]:
         out: dict[str, Any] = {k: float(v[0]) for k, v in infos.items()}

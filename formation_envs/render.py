@@ -104,3 +104,28 @@ class FormationRenderer:
     def close(self) -> None:
         if self._plt is not None:
             self._plt.close(self.fig)
+
+
+class RenderMixin:
+    """``render()``/``close()`` for the env classes (PettingZoo and gymnasium forms alike).
+
+    Needs ``render_mode``, ``config``, ``engine`` and ``positions`` on the class.
+    """
+
+    _renderer: FormationRenderer | None = None
+
+    def render(self):
+        if self.render_mode is None:
+            import gymnasium
+
+            gymnasium.logger.warn("render() called without a render_mode; nothing to draw")
+            return None
+        if self._renderer is None:
+            self._renderer = FormationRenderer(self.config.formation, self.render_mode)
+        t = int(self.engine.steps[0]) * self.config.dt
+        return self._renderer.draw(self.positions, self.config.target_velocity, t)
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
