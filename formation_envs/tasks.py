@@ -150,11 +150,19 @@ def _build_tasks() -> dict[str, Task]:
             frozenset({"displacement"}),
             {
                 "paper": _example(
-                    "paper", _displacement_ring(), _DIAMOND_START, one, 20.0,
+                    "paper",
+                    _displacement_ring(),
+                    _DIAMOND_START,
+                    one,
+                    20.0,
                     "Example 1, cyclic ring graph",
                 ),
                 "paper_line": _example(
-                    "paper_line", _displacement_line(), _DIAMOND_START, one, 20.0,
+                    "paper_line",
+                    _displacement_line(),
+                    _DIAMOND_START,
+                    one,
+                    20.0,
                     "Example 1, acyclic line graph",
                 ),
             },
