@@ -180,7 +180,11 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--episodes", type=int, default=10, help="episodes per task/condition")
     p.add_argument("--seed", type=int, default=0, help="episode k uses reset(seed=SEED + k)")
-    p.add_argument("--policy", default="baseline", help=f"one of {sorted(POLICIES)}")
+    p.add_argument(
+        "--policy",
+        default="baseline",
+        help=f"one of {sorted(POLICIES)}, or a run directory written by train.py",
+    )
     p.add_argument(
         "--conditions",
         nargs="+",
