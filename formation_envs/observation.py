@@ -48,6 +48,16 @@ SLOT_FIELDS: tuple[str, ...] = (
     "w2",
 )
 _TINY = 1e-12
+#: From this many copies on, observations are built batch-last (the same numbers, fewer and
+#: longer memory runs); below, slot by slot.
+BATCH_LAST_MIN = 64
+#: Raw unit dtypes by byte width: a d-wide field moves as one element (bit copies).
+_UNITS = {4: np.dtype(np.uint32), 8: np.dtype(np.uint64), 16: np.dtype(np.complex128)}
+
+
+def _units(x: Array, d: int) -> Array:
+    """View (…, d) with a contiguous last axis as (…) raw units of d numbers each."""
+    return x.view(_UNITS[d * x.itemsize])[..., 0]
 
 
 @dataclass(frozen=True)
@@ -276,6 +286,7 @@ class ObservationBuilder:
         self._static = static
 
         self._plan = _fast_plan(formation, self.inc, self.layout, static)
+        self._scratch_bufs: dict[tuple[int, np.dtype], Array] = {}
 
     def relative(self, q: Array, qdot: Array) -> tuple[Array, Array, Array, Array]:
         """r1, w1, r2, w2 per incidence row, each (B, R, d)."""
@@ -323,9 +334,17 @@ class ObservationBuilder:
         order. Relative measurements are gathered per slot and written straight into the
         result; an edge's error is computed once and seen as ±e from its two ends.
         ``out``: a C-contiguous (B, N, size) array of ``dtype`` to fill instead of a new one.
+        From ``BATCH_LAST_MIN`` copies on, built batch-last (:meth:`_build_batch_last`).
         """
         plan, lay = self._plan, self.layout
         bsz, n, d = q.shape
+        if (
+            bsz >= BATCH_LAST_MIN
+            and d * np.dtype(dtype).itemsize in _UNITS
+            and d * 8 in _UNITS
+            and (out is None or out.flags.c_contiguous)
+        ):
+            return self._build_batch_last(q, qdot, xi, errors, np.dtype(dtype), out)
         k, size = lay.max_degree, lay.size
         obs = np.empty((bsz, n, size), dtype=dtype) if out is None else out
         obs[...] = plan.templates[np.dtype(dtype)]
@@ -362,6 +381,75 @@ class ObservationBuilder:
             err_field[...] = placed.reshape(shape)
         else:
             np.multiply(placed.reshape(shape), plan.err_sign.reshape(n, k, 1), out=err_field)
+        return obs
+
+    def _scratch(self, bsz: int, dtype: np.dtype) -> Array:
+        """A (N, size/d, B, d) batch-last buffer whose static fields hold the template (kept
+        between calls, a few shapes at most: only the measured fields are rewritten)."""
+        key = (bsz, dtype)
+        buf = self._scratch_bufs.get(key)
+        if buf is None:
+            lay, n, d = self.layout, self.formation.n_agents, self.formation.dim
+            buf = np.empty((n, lay.size // d, bsz, d), dtype)
+            buf[...] = self._plan.templates[dtype].reshape(n, lay.size // d, 1, d)
+            if len(self._scratch_bufs) >= 4:  # e.g. a full chunk and the last one
+                self._scratch_bufs.pop(next(iter(self._scratch_bufs)))
+            self._scratch_bufs[key] = buf
+        return buf
+
+    def _build_batch_last(
+        self,
+        q: Array,
+        qdot: Array,
+        xi: Array,
+        errors: list[Array],
+        dtype: np.dtype,
+        out: Array | None,
+    ) -> Array:
+        """:meth:`build_from_errors` for many copies, the same numbers: every field is written
+        as rows that are contiguous over the batch, then one transpose of d-wide units (raw bit
+        copies) gives (B, N, size). Every field of the layout is d-aligned (1 + 4 + 1 = 6)."""
+        plan, lay = self._plan, self.layout
+        bsz, n, d = q.shape
+        k, su, nu = lay.max_degree, lay.slot_size // d, lay.size // d
+        off = lay.slot_offsets
+        buf = self._scratch(bsz, dtype)  # (N, nu, B, d)
+        xi_units = _units(np.ascontiguousarray(xi, dtype=dtype), d)
+        _units(buf[:, 0], d)[...] = xi_units.T  # velocity error ξ
+        state = np.empty((n, 2, bsz, d))  # [q | q̇] per agent, batch-last
+        _units(state[:, 0], d)[...] = _units(np.ascontiguousarray(q), d).T
+        _units(state[:, 1], d)[...] = _units(np.ascontiguousarray(qdot), d).T
+        own = np.take(state, plan.agent, axis=0).reshape(n, k, 2, bsz, d)
+        slots = buf[:, 1:].reshape(n, k, su, bsz, d)
+        for other, name in ((plan.other1, "r1"), (plan.other2, "r2")):
+            if other is not None:  # [r | w] = [q_j − q_i | q̇_j − q̇_i]
+                u = off[name].start // d
+                rel = np.take(state, other, axis=0).reshape(n, k, 2, bsz, d)
+                np.subtract(rel, own, out=slots[:, :, u : u + 2])
+        ue = off["error"].start // d
+        if plan.scalar_error:  # distance only: (e, 0, …), the same at both ends
+            stacked = np.concatenate([e.T for e in errors] + [np.zeros((1, bsz))], axis=0)
+            placed = np.take(stacked, plan.err_index, axis=0)
+            slots[:, :, ue, :, 0] = placed.reshape(n, k, bsz)
+        else:
+            blocks = []
+            for e in errors + ([self._angle_errors(q)] if len(plan.angle_rows) else []):
+                field = np.zeros((e.shape[1], bsz, d))
+                if e.ndim == 2:  # distance rows: (e, 0, …)
+                    field[..., 0] = e.T
+                else:
+                    _units(field, d)[...] = _units(np.ascontiguousarray(e), d).T
+                blocks.append(field)
+            blocks.append(np.zeros((1, bsz, d)))
+            placed = np.take(np.concatenate(blocks, axis=0), plan.err_index, axis=0)
+            placed = placed.reshape(n, k, bsz, d)
+            if plan.err_sign is None:
+                slots[:, :, ue] = placed
+            else:
+                np.multiply(placed, plan.err_sign.reshape(n, k, 1, 1), out=slots[:, :, ue])
+        obs = np.empty((bsz, n, lay.size), dtype=dtype) if out is None else out
+        flat = _units(buf, d).reshape(n * nu, bsz)
+        _units(obs.reshape(bsz, n * nu, d), d)[...] = flat.T
         return obs
 
     def _angle_errors(self, q: Array) -> Array:

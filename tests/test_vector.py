@@ -276,20 +276,22 @@ def test_closest_pair_large_n_matches_dense():
         *(lambda t=t: make_config(t).formation for t in TASK_NAMES),
     ],
 )
-def test_fast_observations_equal_the_reference_builder(make):
-    """The per-edge fast path gives the same numbers as the slot-by-slot reference."""
+@pytest.mark.parametrize("batch", [4, 70])  # 70 ≥ BATCH_LAST_MIN: the batch-last path
+def test_fast_observations_equal_the_reference_builder(make, batch):
+    """The per-edge fast paths give the same numbers as the slot-by-slot reference."""
     formation = make()
     builder = ObservationBuilder(formation)
     rng = np.random.default_rng(0)
-    shape = (4, formation.n_agents, formation.dim)
-    q = formation.reference_positions + rng.normal(scale=0.3, size=shape)
-    qdot = rng.normal(size=shape)
-    v = rng.normal(size=(4, formation.dim))
-    np.testing.assert_array_equal(builder.build(q, qdot, v), builder.build_generic(q, qdot, v))
-    np.testing.assert_array_equal(
-        builder.build(q, qdot, v, dtype=np.float32),
-        builder.build_generic(q, qdot, v).astype(np.float32),
-    )
+    shape = (batch, formation.n_agents, formation.dim)
+    v = rng.normal(size=(batch, formation.dim))
+    for _ in range(2):  # the second call reuses the batch-last scratch buffer
+        q = formation.reference_positions + rng.normal(scale=0.3, size=shape)
+        qdot = rng.normal(size=shape)
+        want = builder.build_generic(q, qdot, v)
+        np.testing.assert_array_equal(builder.build(q, qdot, v), want)
+        np.testing.assert_array_equal(
+            builder.build(q, qdot, v, dtype=np.float32), want.astype(np.float32)
+        )
 
 
 @pytest.mark.parametrize("uniform", [True, False])
