@@ -217,3 +217,23 @@ class Engine:
         if self.perturb is None:
             return self.sim.observations(np.float32)  # built in float32 directly (H4)
         return self.perturb.observe(self.sim, self.steps).astype(np.float32)
+
+
+class SingleEngineView:
+    """Ground truth of a single env (copy 0 of its ``engine``), shared by both env forms."""
+
+    engine: Engine
+
+    @property
+    def sim(self) -> FormationSim:
+        return self.engine.sim
+
+    @property
+    def positions(self) -> Array:
+        """True positions q, ``(N, d)`` (ground truth; agents observe relative quantities)."""
+        return self.engine.sim.q[0].copy()
+
+    @property
+    def velocities(self) -> Array:
+        """True velocities q̇, ``(N, d)`` (ground truth)."""
+        return self.engine.sim.qdot[0].copy()

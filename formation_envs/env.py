@@ -15,7 +15,7 @@ from pettingzoo import ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec, parallel_to_aec_wrapper
 
 from formation_envs.config import EnvConfig, make_config
-from formation_envs.engine import Engine
+from formation_envs.engine import Engine, SingleEngineView
 from formation_envs.observation import ObservationLayout
 from formation_envs.render import RenderMixin
 
@@ -86,7 +86,7 @@ COMMON_DOC = """
 """
 
 
-class FormationParallelEnv(RenderMixin, ParallelEnv):
+class FormationParallelEnv(SingleEngineView, RenderMixin, ParallelEnv):
     """Formation tracking with port-Hamiltonian point masses (one of the five tasks)."""
 
     metadata: dict[str, Any] = {
@@ -126,21 +126,7 @@ class FormationParallelEnv(RenderMixin, ParallelEnv):
     def action_space(self, agent: str) -> spaces.Box:
         return self.action_spaces[agent]
 
-    # ------------------------------------------------------------------ ground truth
-    @property
-    def sim(self):
-        return self.engine.sim
-
-    @property
-    def positions(self) -> Array:
-        """True positions q, ``(N, d)`` (ground truth; agents observe relative quantities)."""
-        return self.engine.sim.q[0].copy()
-
-    @property
-    def velocities(self) -> Array:
-        """True velocities q̇, ``(N, d)`` (ground truth)."""
-        return self.engine.sim.qdot[0].copy()
-
+    # ------------------------------------------------------------------ formation
     @property
     def formation(self):
         return self.config.formation

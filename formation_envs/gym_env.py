@@ -25,13 +25,13 @@ import numpy as np
 from gymnasium import spaces
 
 from formation_envs.config import make_config
-from formation_envs.engine import Engine
+from formation_envs.engine import Engine, SingleEngineView
 from formation_envs.render import RenderMixin
 
 Array = np.ndarray
 
 
-class FormationGymEnv(RenderMixin, gym.Env):
+class FormationGymEnv(SingleEngineView, RenderMixin, gym.Env):
     """A formation task as one centralised agent (see the module docstring)."""
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 20}
@@ -52,16 +52,6 @@ class FormationGymEnv(RenderMixin, gym.Env):
         mf = self.config.max_force
         self.action_space = spaces.Box(-mf, mf, (n * d,), np.float32)
         self._renderer = None
-
-    @property
-    def positions(self) -> Array:
-        """True positions q, ``(N, d)`` (ground truth)."""
-        return self.engine.sim.q[0].copy()
-
-    @property
-    def velocities(self) -> Array:
-        """True velocities q̇, ``(N, d)`` (ground truth)."""
-        return self.engine.sim.qdot[0].copy()
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)

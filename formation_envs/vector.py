@@ -404,9 +404,6 @@ class FormationVectorEnv(_BatchedTask, VectorEnv):
                 out[f"_{k}"] = mask.copy()
         return out
 
-    def render(self):
-        raise NotImplementedError("vector environments do not render; use a single env")
-
 
 def make_vector_env(
     task: str,
