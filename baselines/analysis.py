@@ -213,10 +213,23 @@ class OdePoint:
     velocity_error: float
 
 
-def env_vs_ode(example: Example, dt: float, window: float, progress=None) -> OdePoint:
-    """Run the env for ``window`` seconds at ``dt`` and compare with DOP853 (tol 1e-10)."""
-    env = make_example_env(example, dt, window / example.spec.horizon)
-    controller = PassivityController(env)
+def env_vs_ode(
+    example: Example,
+    dt: float,
+    window: float,
+    progress=None,
+    *,
+    friction: float | None = None,
+    printed_sign: bool = False,
+) -> OdePoint:
+    """Run the env for ``window`` seconds at ``dt`` and compare with DOP853 (tol 1e-10).
+
+    ``friction`` overrides the plant's D^r; ``printed_sign`` runs the env with the paper's
+    printed (wrong) −D^r v* while the ODE keeps the correct law (a check that can fail).
+    """
+    kwargs = {} if friction is None else {"friction": friction}
+    env = make_example_env(example, dt, window / example.spec.horizon, **kwargs)
+    controller = PassivityController(env, printed_sign=printed_sign)
     (trace,) = rollout([env], controller, [0], record_states=True, progress=progress)
     cfg = env.unwrapped.config
     q_ode, v_ode = integrate_closed_loop(

@@ -18,9 +18,10 @@ import pytest
 from scipy.spatial import Delaunay
 
 from baselines import Gains, PassivityController, formation_force, velocity_force
+from baselines.analysis import env_vs_ode
 from baselines.metrics import H_RTOL, episode_metrics
-from baselines.paper import EXAMPLES, make_example_env, printed_distance_constraints
-from baselines.reference import closed_loop_force, integrate_closed_loop
+from baselines.paper import EXAMPLES, printed_distance_constraints
+from baselines.reference import closed_loop_force
 from baselines.rollout import rollout
 from formation_envs import Bearing, Displacement, Distance, Formation
 from formation_envs.constraints import members
@@ -294,21 +295,9 @@ def test_force_equals_minus_energy_gradient_minus_damping_by_finite_differences(
 
 
 # ------------------------------------------------------------------------ ODE agreement
-def _env_vs_ode(key: str, dt: float, window: float = 2.0) -> float:
+def _env_vs_ode(key: str, dt: float, window: float = 2.0, **kwargs) -> float:
     ex = next(e for e in EXAMPLES if e.key == key)
-    env = make_example_env(ex, dt, window / ex.spec.horizon)
-    ctrl = PassivityController(env)
-    (trace,) = rollout([env], ctrl, [0], record_states=True)
-    cfg = env.unwrapped.config
-    q_ode, _ = integrate_closed_loop(
-        cfg.formation,
-        ex.spec.initial_positions,
-        trace.times,
-        target_velocity=cfg.target_velocity,
-        masses=cfg.masses,
-        friction=cfg.friction,
-    )
-    return float(np.max(np.linalg.norm(np.asarray(trace.positions) - q_ode, axis=-1)))
+    return env_vs_ode(ex, dt, window, **kwargs).position_error
 
 
 @pytest.mark.parametrize("key", EXAMPLE_IDS)
@@ -322,18 +311,7 @@ def test_env_closed_loop_matches_ode_to_first_order_in_dt(key):
 
 def test_ode_reference_detects_a_wrong_law():
     """The comparison can fail: the printed friction sign, with D^r ≠ 0, is far off."""
-    ex = next(e for e in EXAMPLES if e.key == "displacement_ring")
-    env = make_example_env(ex, 0.01, 2.0 / ex.spec.horizon, friction=0.5)
-    (trace,) = rollout([env], PassivityController(env, printed_sign=True), [0], record_states=True)
-    cfg = env.unwrapped.config
-    q_ode, _ = integrate_closed_loop(
-        cfg.formation,
-        ex.spec.initial_positions,
-        trace.times,
-        target_velocity=cfg.target_velocity,
-        friction=0.5,
-    )
-    assert np.max(np.linalg.norm(np.asarray(trace.positions) - q_ode, axis=-1)) > 0.3
+    assert _env_vs_ode("displacement_ring", 0.01, friction=0.5, printed_sign=True) > 0.3
 
 
 # ------------------------------------------------------------------------ paper examples
