@@ -88,12 +88,18 @@ DAMPING_GAIN: dict[str, str] = {
 }
 
 
+#: ``np.sum`` without its Python-level dispatch (the same ufunc reduction, so the same bits;
+#: the force terms run many small reductions per step).
+_sum = np.add.reduce
+
+
 def _dot(a: Array, b: Array) -> Array:
-    return np.sum(a * b, axis=-1, keepdims=True)
+    return _sum(a * b, axis=-1, keepdims=True)
 
 
 def _unit_and_norm(x: Array) -> tuple[Array, Array]:
-    r = np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), _TINY)
+    # |x| as np.linalg.norm computes it for real x and one axis: sqrt(Σ x²)
+    r = np.maximum(np.sqrt(_sum(x * x, axis=-1, keepdims=True)), _TINY)
     return x / r, r
 
 
@@ -172,11 +178,23 @@ def formation_force(layout: ObservationLayout, obs: Array, gains: Gains) -> Arra
     missing = [k for k in layout.kinds if k not in FORCE_TERMS]
     if missing:
         raise ValueError(f"no passivity law for constraint types {missing} (FORCE_TERMS)")
-    forces = np.select(
-        [kind == c for c in range(layout.n_kinds)],
-        [FORCE_TERMS[k](f, gains.damping(k)) for k in layout.kinds],
-    )
-    return np.sum(forces * mask, axis=-2)
+    # only the types some slot has (the argmax of its one-hot, so an empty or failure-masked
+    # slot, all zeros, counts as type 0): every slot still gets exactly its own type's term,
+    # computed on the same arrays, and masked slots still multiply it (0·inf stays NaN)
+    present = np.flatnonzero(np.bincount(kind.reshape(-1), minlength=layout.n_kinds))
+    kinds = layout.kinds
+    if len(present) == 1:
+        k = kinds[present[0]]
+        forces = FORCE_TERMS[k](f, gains.damping(k))
+        forces = forces.astype(np.result_type(forces, 0), copy=False)  # np.select's dtype
+    else:
+        if len(present) == 0:  # no slots at all (an empty batch)
+            present = range(layout.n_kinds)
+        forces = np.select(
+            [kind == c for c in present],
+            [FORCE_TERMS[kinds[c]](f, gains.damping(kinds[c])) for c in present],
+        )
+    return _sum(forces * mask, axis=-2)
 
 
 def velocity_force(

@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from formation_envs.conditions import FAILURE_WINDOW, Conditions
-from formation_envs.constraints import members
+from formation_envs.constraints import KINDS, REGISTRY, members
 from formation_envs.dynamics import closed_loop_hamiltonian
 from formation_envs.formation import Formation
 from formation_envs.observation import ObservationBuilder
@@ -100,6 +100,10 @@ class Perturbations:
         self._noise_size = (2 * p + n) * d if cond.noisy else 0
         self._gust_size = n * d if cond.gust_std > 0 else 0
         self._noise = np.zeros((b, self._noise_size))
+        # every step's draws land in one buffer, row k from copy k's own stream (no list)
+        self._draws = np.empty((b, self._gust_size + self._noise_size))
+        # pair noise with a zero row P ("no member", the r2 of an edge), filled per step
+        self._pair_noise = np.zeros((b, 2, p + 1, d))
         # delay: ring buffer of the last k + 1 states, shared head index
         k = cond.delay_steps
         self._q_hist = np.zeros((k + 1, b, n, d))
@@ -109,6 +113,9 @@ class Perturbations:
         self.fail_agent = np.full(b, -1, dtype=np.intp)
         self.fail_step = np.full(b, np.iinfo(np.int64).max, dtype=np.int64)
         self.member = membership(f)
+        self._member_t = self.member.T.astype(np.int64)  # for active(): (N, C) counts
+        self._agents = np.arange(n)[None, :]
+        self._failed_cache: tuple[bytes, Array] | None = None
         self.energy_w = constraint_energy_weights(f)
         pairs = f.sensing_pairs
         self._pair_member = np.zeros((len(pairs), len(f.constraints)), dtype=bool)
@@ -116,8 +123,30 @@ class Perturbations:
         for ci, c in enumerate(f.constraints):
             for a, bb in c.legs:
                 self._pair_member[lookup[tuple(sorted((a, bb)))], ci] = True
+        self._pair_member_t = self._pair_member.T.astype(np.int64)
         self._sensing = (pairs[:, 0], pairs[:, 1])
         self._all_pairs = np.triu_indices(n, 1) if n <= 256 else self._sensing
+        self._obs_plan(builder)
+
+    def _obs_plan(self, builder: ObservationBuilder) -> None:
+        """Index tables of :meth:`observe` (once): the rows of ``builder.build_generic`` per
+        constraint type, and where each slot row lands in an agent's flat observation."""
+        inc, lay = builder.inc, builder.layout
+        n_rows = len(inc.agent)
+        self._error_blocks = []  # (slot_error, its rows or None for all, target, is_vertex)
+        for k in np.unique(inc.kind).tolist():
+            rows = np.flatnonzero(inc.kind == k)
+            self._error_blocks.append(
+                (
+                    REGISTRY[KINDS[k]].group_type.slot_error,
+                    None if len(rows) == n_rows else rows,
+                    inc.target[rows],
+                    inc.is_vertex[rows],
+                )
+            )
+        start = inc.agent * lay.size + lay.slots.start + inc.slot * lay.slot_size
+        self._obs_dest = (start[:, None] + np.arange(lay.slot_size)).reshape(-1)
+        self._slot_rows: dict[int, Array] = {}  # batch size -> (B, R, slot) with static fields
 
     # ---------------------------------------------------------------- reset
     def reset(self, idx: Array, rngs: Sequence[np.random.Generator], sim: FormationSim) -> None:
@@ -139,6 +168,7 @@ class Perturbations:
                 self.gust[k] = cond.gust_std * rng.standard_normal((n, self.d))
             if self._noise_size:
                 self._noise[k] = rng.standard_normal(self._noise_size)
+        self._failed_cache = None
         if cond.disturbed:
             self.disturbance[idx] = self.wind + self.gust[idx]
         if cond.delayed:
@@ -147,9 +177,17 @@ class Perturbations:
 
     # ---------------------------------------------------------------- step
     def failed(self, steps: Array) -> Array:
-        """(B, N) bool: agent i of copy b has failed by step ``steps[b]``."""
-        hit = np.arange(self.n)[None, :] == self.fail_agent[:, None]
-        return hit & (steps >= self.fail_step)[:, None]
+        """(B, N) bool: agent i of copy b has failed by step ``steps[b]`` (read-only: a step
+        asks several times for the same steps, and gets the same array)."""
+        key = steps.tobytes() + self.fail_agent.tobytes() + self.fail_step.tobytes()
+        cache = self._failed_cache
+        if cache is not None and cache[0] == key:
+            return cache[1]
+        hit = self._agents == self.fail_agent[:, None]
+        out = hit & (steps >= self.fail_step)[:, None]
+        out.flags.writeable = False
+        self._failed_cache = (key, out)
+        return out
 
     def actuate(self, force: Array, steps: Array) -> tuple[Array, Array]:
         """Applied force ũ (B, N, d) from the commanded one, and which agents saturated."""
@@ -169,7 +207,9 @@ class Perturbations:
         cond = self.cond
         size = self._gust_size + self._noise_size
         if size:
-            draws = np.stack([rng.standard_normal(size) for rng in rngs])  # one draw per copy
+            draws = self._draws
+            for k, rng in enumerate(rngs):  # one draw per copy, from its own stream
+                rng.standard_normal(out=draws[k])
             if self._gust_size:
                 a, b = self.ou
                 g = draws[:, : self._gust_size].reshape(self.gust.shape)
@@ -192,39 +232,61 @@ class Perturbations:
 
     def observe(self, sim: FormationSim, steps: Array) -> Array:
         """Observations (B, N, size) with delay, noise and failure masks applied."""
-        cond, lay = self.cond, self.builder.layout
+        cond, lay, inc = self.cond, self.builder.layout, self.builder.inc
         qm, vm = self.measured_state(sim)
         r1, w1, r2, w2 = self.builder.relative(qm, vm)
         bsz, d, p = sim.q.shape[0], self.d, self.n_pairs
         if cond.noisy:
-            s = cond.obs_noise_std
-            pn = self._noise[:, : 2 * p * d].reshape(bsz, 2, p, d)
-            zero = np.zeros((bsz, 2, 1, d))
-            pn = np.concatenate([pn, zero], axis=2)  # row P: no measurement (r2 of an edge)
-            r1 = r1 + s * pn[:, 0, self._pair1]
-            w1 = w1 + s * pn[:, 1, self._pair1]
-            r2 = r2 + s * pn[:, 0, self._pair2]
-            w2 = w2 + s * pn[:, 1, self._pair2]
-        obs = self.builder.build(sim.q, sim.qdot, sim.target_velocity, relative=(r1, w1, r2, w2))
+            pn = self._pair_noise
+            if pn.shape[0] != bsz:
+                pn = np.zeros((bsz, 2, p + 1, d))
+            pn[:, :, :p] = self._noise[:, : 2 * p * d].reshape(bsz, 2, p, d)
+            pn = cond.obs_noise_std * pn  # row P stays 0: no measurement (r2 of an edge)
+            n1, n2 = pn.take(self._pair1, axis=2), pn.take(self._pair2, axis=2)
+            r1, w1 = r1 + n1[:, 0], w1 + n1[:, 1]
+            r2, w2 = r2 + n2[:, 0], w2 + n2[:, 1]
+        # what builder.build(..., relative=) gives, from the tables of _obs_plan
+        rows = self._slot_rows.get(bsz)
+        if rows is None:
+            static = self.builder._static
+            rows = self._slot_rows[bsz] = np.broadcast_to(static, (bsz, *static.shape)).copy()
+        off = lay.slot_offsets
+        err = off["error"]
+        for slot_error, idx, target, is_vertex in self._error_blocks:
+            sel = slice(None) if idx is None else idx
+            e = slot_error(
+                target,
+                is_vertex,
+                r1 if idx is None else r1[:, idx],
+                r2 if idx is None else r2[:, idx],
+            )
+            if e.ndim == r1.ndim:
+                rows[:, sel, err] = e
+            else:  # scalar error: the field is (e, 0, …) (the zeros are static)
+                rows[:, sel, err.start] = e
+        rows[..., off["r1"]] = r1
+        rows[..., off["w1"]] = w1
+        rows[..., off["r2"]] = r2
+        rows[..., off["w2"]] = w2
+        failed = self.failed(steps) if cond.fails else None
+        masked = failed is not None and bool(failed.any())
+        if masked:  # constraints of a failed agent drop out of its members' slots
+            rows = rows * self.active(failed)[:, inc.constraint, None]
+        obs = np.zeros((bsz, self.n * lay.size))
+        obs[:, self._obs_dest] = rows.reshape(bsz, -1)
+        obs = obs.reshape(bsz, self.n, lay.size)
+        obs[..., lay.velocity_error] = sim.qdot - sim.target_velocity[:, None, :]
         if cond.noisy:
             own = self._noise[:, 2 * p * d :].reshape(bsz, self.n, d)
             obs[..., lay.velocity_error] += cond.obs_noise_std * own
-        if cond.fails:
-            failed = self.failed(steps)
-            if failed.any():
-                inc = self.builder.inc
-                active = self.active(failed)
-                slots = obs[..., lay.slots].reshape(bsz, self.n, lay.max_degree, lay.slot_size)
-                slots[:, inc.agent, inc.slot] *= active[:, inc.constraint, None]
-                obs[..., lay.slots] = slots.reshape(bsz, self.n, -1)
-                if cond.failure.mode == "removed":
-                    obs[failed] = 0.0
+        if masked and cond.failure.mode == "removed":
+            obs[failed] = 0.0
         return obs
 
     # ---------------------------------------------------------------- failure-aware metrics
     def active(self, failed: Array) -> Array:
         """(B, C) bool: constraints none of whose members has failed."""
-        return ~((failed.astype(np.int64) @ self.member.T.astype(np.int64)) > 0)
+        return ~((failed.astype(np.int64) @ self._member_t) > 0)
 
     def update_infos(
         self, infos: dict[str, Array], sim: FormationSim, steps: Array, sat: Array
@@ -236,8 +298,8 @@ class Perturbations:
         if not cond.fails:
             return
         failed = self.failed(steps)
-        infos["failed_agent"] = np.where(failed.any(axis=1), self.fail_agent, -1).astype(float)
         any_failed = failed.any(axis=1)
+        infos["failed_agent"] = np.where(any_failed, self.fail_agent, -1).astype(float)
         if not any_failed.any():
             return
         alive = ~failed
@@ -250,7 +312,7 @@ class Perturbations:
         ham = closed_loop_hamiltonian(sim.masses, xi2, energy)
         ferr = np.max(np.where(active, err, 0.0), axis=1)
         verr = np.sqrt(np.max(xi2, axis=1))
-        pair_active = (active.astype(np.int64) @ self._pair_member.T.astype(np.int64)) > 0
+        pair_active = (active.astype(np.int64) @ self._pair_member_t) > 0
         cdist = np.min(np.where(pair_active, self._pair_dist(sim.q, self._sensing), np.inf), axis=1)
         if cond.failure.mode == "removed":
             i, j = self._all_pairs
