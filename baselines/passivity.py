@@ -181,19 +181,18 @@ def formation_force(layout: ObservationLayout, obs: Array, gains: Gains) -> Arra
     # only the types some slot has (the argmax of its one-hot, so an empty or failure-masked
     # slot, all zeros, counts as type 0): every slot still gets exactly its own type's term,
     # computed on the same arrays, and masked slots still multiply it (0·inf stays NaN)
-    present = np.flatnonzero(np.bincount(kind.reshape(-1), minlength=layout.n_kinds))
+    present = np.flatnonzero(np.bincount(kind.reshape(-1), minlength=layout.n_kinds)).tolist()
+    if not present:  # no slots at all (an empty batch)
+        present = list(range(layout.n_kinds))
     kinds = layout.kinds
-    if len(present) == 1:
-        k = kinds[present[0]]
-        forces = FORCE_TERMS[k](f, gains.damping(k))
-        forces = forces.astype(np.result_type(forces, 0), copy=False)  # np.select's dtype
-    else:
-        if len(present) == 0:  # no slots at all (an empty batch)
-            present = range(layout.n_kinds)
-        forces = np.select(
-            [kind == c for c in present],
-            [FORCE_TERMS[kinds[c]](f, gains.damping(kinds[c])) for c in present],
-        )
+    terms = [FORCE_TERMS[kinds[c]](f, gains.damping(kinds[c])) for c in present]
+    # np.select(kind == c, terms) without its broadcast_arrays: its dtype (the default 0
+    # takes part), the last term everywhere, then each other type where it is the slot's
+    shape = np.broadcast_shapes(kind.shape, *(t.shape for t in terms))
+    forces = np.empty(shape, dtype=np.result_type(*terms, 0))
+    forces[...] = terms[-1]
+    for c, term in zip(present[:-1], terms[:-1], strict=True):
+        np.copyto(forces, term, where=kind == c)
     return _sum(forces * mask, axis=-2)
 
 

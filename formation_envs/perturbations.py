@@ -27,6 +27,9 @@ if TYPE_CHECKING:  # config imports conditions; keep the runtime free of import 
 
 Array = np.ndarray
 _TINY = 1e-12
+# the ufunc reductions behind np.sum / np.max / np.min, without their Python-level dispatch
+# (the same reductions, so the same bits; a step runs several on (B,) and (B, C) arrays)
+_sum, _max, _min = np.add.reduce, np.maximum.reduce, np.minimum.reduce
 
 # --------------------------------------------------------------------------------------------
 # Batched kernels
@@ -294,7 +297,8 @@ class Perturbations:
         """Replace the info quantities by their failure-aware values; add the condition keys."""
         cond = self.cond
         if cond.saturates:
-            infos["saturation"] = sat.mean(axis=1).astype(float)
+            # sat.mean(axis=1): the float64 count over N (how np.mean averages booleans)
+            infos["saturation"] = _sum(sat, axis=1, dtype=np.float64) / sat.shape[1]
         if not cond.fails:
             return
         failed = self.failed(steps)
@@ -308,18 +312,19 @@ class Perturbations:
         err = f.constraint_errors(sim.q)
         xi = sim.qdot - sim.target_velocity[:, None, :]
         xi2 = np.einsum("bni,bni->bn", xi, xi) * alive
-        energy = np.sum(active * self.energy_w * err**2, axis=1)
+        energy = _sum(active * self.energy_w * err**2, axis=1)
         ham = closed_loop_hamiltonian(sim.masses, xi2, energy)
-        ferr = np.max(np.where(active, err, 0.0), axis=1)
-        verr = np.sqrt(np.max(xi2, axis=1))
+        ferr = _max(np.where(active, err, 0.0), axis=1)
+        verr = np.sqrt(_max(xi2, axis=1))
         pair_active = (active.astype(np.int64) @ self._pair_member_t) > 0
-        cdist = np.min(np.where(pair_active, self._pair_dist(sim.q, self._sensing), np.inf), axis=1)
+        cdist = _min(np.where(pair_active, self._pair_dist(sim.q, self._sensing), np.inf), axis=1)
         if cond.failure.mode == "removed":
             i, j = self._all_pairs
             both = alive[:, i] & alive[:, j]
-            mdist = np.min(np.where(both, self._pair_dist(sim.q, self._all_pairs), np.inf), axis=1)
+            mdist = _min(np.where(both, self._pair_dist(sim.q, self._all_pairs), np.inf), axis=1)
         else:
             mdist = infos["min_distance"]
+        every = bool(any_failed.all())
         for key, val in (
             ("hamiltonian", ham),
             ("formation_error", ferr),
@@ -327,7 +332,9 @@ class Perturbations:
             ("min_distance", mdist),
             ("min_constraint_distance", cdist),
         ):
-            infos[key] = np.where(any_failed, val, infos[key])
+            old = infos[key]
+            # np.where(any_failed, val, old) is val itself when every copy has a failure
+            infos[key] = val if every and val.dtype == old.dtype else np.where(any_failed, val, old)
 
     @staticmethod
     def _pair_dist(q: Array, pairs: tuple[Array, Array]) -> Array:

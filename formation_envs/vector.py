@@ -340,10 +340,11 @@ class _SharedPolicyVecEnv(_BatchedTask):
     def _info_dicts(self, info: dict[str, Array]) -> list[dict[str, Any]]:
         """Per sub-environment info dicts: copy c's engine infos for each of its agents."""
         keys = list(info)
-        rows = zip(*(np.asarray(info[k], dtype=float).tolist() for k in keys), strict=True)
+        # one (keys, B) array and one tolist(); each sub-env gets its own copy of its copy's dict
+        rows = np.array([info[k] for k in keys], dtype=float).T.tolist()
         per_copy = [dict(zip(keys, vals, strict=True)) for vals in rows]
         n = self.n_agents
-        return [dict(per_copy[c]) for c in range(self.num_copies) for _ in range(n)]
+        return [d.copy() for d in per_copy for _ in range(n)]
 
     # ---------------------------------------------------------------- VecEnv plumbing
     def close(self) -> None:
