@@ -132,8 +132,8 @@ class Perturbations:
         self._obs_plan(builder)
 
     def _obs_plan(self, builder: ObservationBuilder) -> None:
-        """Index tables of :meth:`observe` (once): the rows of ``builder.build_generic`` per
-        constraint type, and where each slot row lands in an agent's flat observation."""
+        """Tables of :meth:`observe` (once): the rows of ``builder.build_generic`` per
+        constraint type."""
         inc, lay = builder.inc, builder.layout
         n_rows = len(inc.agent)
         self._error_blocks = []  # (slot_error, its rows or None for all, target, is_vertex)
@@ -147,8 +147,6 @@ class Perturbations:
                     inc.is_vertex[rows],
                 )
             )
-        start = inc.agent * lay.size + lay.slots.start + inc.slot * lay.slot_size
-        self._obs_dest = (start[:, None] + np.arange(lay.slot_size)).reshape(-1)
         self._slot_rows: dict[int, Array] = {}  # batch size -> (B, R, slot) with static fields
 
     # ---------------------------------------------------------------- reset
@@ -275,9 +273,9 @@ class Perturbations:
         masked = failed is not None and bool(failed.any())
         if masked:  # constraints of a failed agent drop out of its members' slots
             rows = rows * self.active(failed)[:, inc.constraint, None]
-        obs = np.zeros((bsz, self.n * lay.size))
-        obs[:, self._obs_dest] = rows.reshape(bsz, -1)
-        obs = obs.reshape(bsz, self.n, lay.size)
+        obs = np.zeros((bsz, self.n, lay.size))
+        slots = obs[..., lay.slots].reshape(bsz, self.n, lay.max_degree, lay.slot_size)  # a view
+        slots[:, inc.agent, inc.slot] = rows
         obs[..., lay.velocity_error] = sim.qdot - sim.target_velocity[:, None, :]
         if cond.noisy:
             own = self._noise[:, 2 * p * d :].reshape(bsz, self.n, d)
