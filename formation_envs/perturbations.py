@@ -30,6 +30,7 @@ _TINY = 1e-12
 # the ufunc reductions behind np.sum / np.max / np.min, without their Python-level dispatch
 # (the same reductions, so the same bits; a step runs several on (B,) and (B, C) arrays)
 _sum, _max, _min = np.add.reduce, np.maximum.reduce, np.minimum.reduce
+_or, _and = np.logical_or.reduce, np.logical_and.reduce  # x.any(axis) / x.all(axis)
 
 # --------------------------------------------------------------------------------------------
 # Batched kernels
@@ -270,7 +271,7 @@ class Perturbations:
         rows[..., off["r2"]] = r2
         rows[..., off["w2"]] = w2
         failed = self.failed(steps) if cond.fails else None
-        masked = failed is not None and bool(failed.any())
+        masked = failed is not None and bool(_or(failed, axis=None))
         if masked:  # constraints of a failed agent drop out of its members' slots
             rows = rows * self.active(failed)[:, inc.constraint, None]
         obs = np.zeros((bsz, self.n, lay.size))
@@ -300,9 +301,9 @@ class Perturbations:
         if not cond.fails:
             return
         failed = self.failed(steps)
-        any_failed = failed.any(axis=1)
+        any_failed = _or(failed, axis=1)
         infos["failed_agent"] = np.where(any_failed, self.fail_agent, -1).astype(float)
-        if not any_failed.any():
+        if not _or(any_failed):
             return
         alive = ~failed
         active = self.active(failed)
@@ -322,7 +323,7 @@ class Perturbations:
             mdist = _min(np.where(both, self._pair_dist(sim.q, self._all_pairs), np.inf), axis=1)
         else:
             mdist = infos["min_distance"]
-        every = bool(any_failed.all())
+        every = bool(_and(any_failed))
         for key, val in (
             ("hamiltonian", ham),
             ("formation_error", ferr),
