@@ -135,7 +135,7 @@ class Perturbations:
     def _obs_plan(self, builder: ObservationBuilder) -> None:
         """Tables of :meth:`observe` (once): the rows of ``builder.build_generic`` per
         constraint type."""
-        inc, lay = builder.inc, builder.layout
+        inc = builder.inc
         n_rows = len(inc.agent)
         self._error_blocks = []  # (slot_error, its rows or None for all, target, is_vertex)
         for k in np.unique(inc.kind).tolist():

@@ -315,24 +315,26 @@ class _SharedPolicyVecEnv(_BatchedTask):
         done = res.terminated | res.truncated
         obs = res.observations
         infos = self._info_dicts(res.infos)
-        trunc = res.truncated.tolist()
         self._episode_return += res.rewards
         self._episode_length += 1
-        elapsed = round(time.time() - self._t_start, 6)
-        for c in np.flatnonzero(done).tolist():
-            for i in range(n):  # bookkeeping for finished copies only, not physics
-                info = infos[c * n + i]
-                info["terminal_observation"] = obs[c, i].copy()
-                info["TimeLimit.truncated"] = trunc[c]
-            infos[c * n]["episode"] = {  # once per formation episode (SB3's Monitor layout)
-                "r": float(self._episode_return[c]),
-                "l": int(self._episode_length[c]),
-                "t": elapsed,
-            }
-        self._episode_return[done] = 0.0
-        self._episode_length[done] = 0
-        if done.any():  # terminal observations are copied out above; reset in the same step
-            self.engine.reset(indices=np.flatnonzero(done))
+        finished = np.flatnonzero(done).tolist()
+        if finished:  # bookkeeping for finished copies only, not physics
+            trunc = res.truncated.tolist()
+            elapsed = round(time.time() - self._t_start, 6)
+            for c in finished:
+                for i in range(n):
+                    info = infos[c * n + i]
+                    info["terminal_observation"] = obs[c, i].copy()
+                    info["TimeLimit.truncated"] = trunc[c]
+                infos[c * n]["episode"] = {  # once per formation episode (SB3's Monitor layout)
+                    "r": float(self._episode_return[c]),
+                    "l": int(self._episode_length[c]),
+                    "t": elapsed,
+                }
+            self._episode_return[done] = 0.0
+            self._episode_length[done] = 0
+            # terminal observations are copied out above; reset in the same step
+            self.engine.reset(indices=np.array(finished, dtype=np.intp))
             obs = self.engine.last_obs  # a fresh array: the step's, with the new starts' rows
         rewards = np.repeat(res.rewards, n)
         return obs.reshape(self.num_envs, -1), rewards, np.repeat(done, n), infos
