@@ -610,3 +610,60 @@ def test_without_agents_renumbers_what_survives():
     np.testing.assert_allclose(sub.constraint_errors(q[keep])[0], f.constraint_errors(q)[0, kept])
     with pytest.raises(ValueError, match="out of range"):
         f.without_agents([4])
+
+
+def _reference_observe(pert, sim, steps):
+    """Perturbed observations the direct way: ObservationBuilder.build from the noisy (delayed)
+    relative measurements, then the own-ξ noise, then the failure mask on whole slots."""
+    cond, builder = pert.cond, pert.builder
+    lay, inc = builder.layout, builder.inc
+    bsz, n, d, p = sim.q.shape[0], pert.n, pert.d, pert.n_pairs
+    r1, w1, r2, w2 = builder.relative(*pert.measured_state(sim))
+    if cond.noisy:
+        s = cond.obs_noise_std
+        pn = pert._noise[:, : 2 * p * d].reshape(bsz, 2, p, d)
+        pn = np.concatenate([pn, np.zeros((bsz, 2, 1, d))], axis=2)  # row P: no measurement
+        r1, w1 = r1 + s * pn[:, 0, pert._pair1], w1 + s * pn[:, 1, pert._pair1]
+        r2, w2 = r2 + s * pn[:, 0, pert._pair2], w2 + s * pn[:, 1, pert._pair2]
+    obs = builder.build(sim.q, sim.qdot, sim.target_velocity, relative=(r1, w1, r2, w2))
+    if cond.noisy:
+        own = pert._noise[:, 2 * p * d :].reshape(bsz, n, d)
+        obs[..., lay.velocity_error] += cond.obs_noise_std * own
+    failed = pert.failed(steps) if cond.fails else np.zeros((bsz, n), dtype=bool)
+    if failed.any():
+        slots = obs[..., lay.slots].reshape(bsz, n, lay.max_degree, lay.slot_size)
+        slots[:, inc.agent, inc.slot] *= pert.active(failed)[:, inc.constraint, None]
+        obs[..., lay.slots] = slots.reshape(bsz, n, -1)
+        if cond.failure.mode == "removed":
+            obs[failed] = 0.0
+    return obs
+
+
+@pytest.mark.parametrize("task", sorted(TASK_MODULES))
+@pytest.mark.parametrize(
+    "conditions",
+    [
+        "hard",
+        "noisy",
+        "delayed",
+        {"failure": {"mode": "removed"}, "obs_noise_std": 0.05},
+    ],
+    ids=["hard", "noisy", "delayed", "removed-noisy"],
+)
+def test_perturbed_observations_equal_the_direct_build_bit_for_bit(task, conditions):
+    """The engine's perturbed observations (built from tables made once) are, bit for bit, the
+    direct build of :func:`_reference_observe`, before and after the failure."""
+    kw = conditions if isinstance(conditions, dict) else {"conditions": conditions}
+    cfg = make_config(task, max_steps=8, **kw)
+    eng = Engine(cfg, 3)
+    for c in range(3):
+        eng.seed(10 + c, c)
+    eng.reset()
+    rng = np.random.default_rng(1)
+    for _ in range(7):
+        force = rng.uniform(-1, 1, (3, cfg.n_agents, cfg.dim)) * cfg.action_bound
+        obs = eng.step(force).observations
+        want = _reference_observe(eng.perturb, eng.sim, eng.steps)
+        assert obs.tobytes() == want.astype(np.float32).tobytes()
+        got = eng.perturb.observe(eng.sim, eng.steps)
+        assert got.dtype == want.dtype and got.tobytes() == want.tobytes()

@@ -21,10 +21,14 @@ from baselines import Gains, PassivityController, formation_force, velocity_forc
 from baselines.analysis import env_vs_ode
 from baselines.metrics import H_RTOL, episode_metrics
 from baselines.paper import EXAMPLES, printed_distance_constraints
+from baselines.passivity import FORCE_TERMS
 from baselines.reference import closed_loop_force
 from baselines.rollout import rollout
 from formation_envs import Bearing, Displacement, Distance, Formation
+from formation_envs.config import make_config
 from formation_envs.constraints import members
+from formation_envs.engine import Engine
+from formation_envs.tasks import TASKS
 
 EXAMPLE_IDS = [e.key for e in EXAMPLES]
 
@@ -480,3 +484,30 @@ def test_controller_speaks_the_normalised_action_space(task):
     plain.step(u)
     unit.step(a)
     np.testing.assert_allclose(unit.unwrapped.positions, plain.unwrapped.positions, atol=1e-6)
+
+
+@pytest.mark.parametrize("task", sorted(TASKS))
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_formation_force_is_the_all_types_select_bit_for_bit(task, dtype):
+    """formation_force evaluates only the types its slots have; the result is, bit for bit, the
+    np.select over every registered type's term, also for empty and failure-masked slots
+    (all-zero one-hot: type 0) and non-finite entries (a masked inf slot gives 0·inf = NaN)."""
+    cfg = make_config(task, conditions="hard", max_steps=8)
+    eng = Engine(cfg, 4)
+    for c in range(4):
+        eng.seed(c, c)
+    eng.reset()
+    for _ in range(6):  # the failure happens from 25 % of the horizon on
+        eng.step(np.zeros((4, cfg.n_agents, cfg.dim)))
+    lay, gains, rng = cfg.layout, Gains(), np.random.default_rng(0)
+    good = eng.last_obs.astype(dtype)
+    bad = good.copy().reshape(-1)
+    hit = rng.integers(0, bad.size, bad.size // 10)
+    bad[hit] = rng.choice(np.array([np.inf, -np.inf, np.nan, -0.0], dtype), hit.size)
+    for obs in (good, bad.reshape(good.shape)):
+        f = lay.unpack(obs)
+        kind = np.argmax(f["kind"], axis=-1)[..., None]
+        terms = [FORCE_TERMS[k](f, gains.damping(k)) for k in lay.kinds]
+        want = np.sum(np.select([kind == c for c in range(lay.n_kinds)], terms) * f["mask"], -2)
+        got = formation_force(lay, obs, gains)
+        assert got.dtype == want.dtype and got.tobytes() == want.tobytes()
