@@ -120,6 +120,7 @@ class Perturbations:
         self._member_t = self.member.T.astype(np.int64)  # for active(): (N, C) counts
         self._agents = np.arange(n)[None, :]
         self._failed_cache: tuple[bytes, Array] | None = None
+        self._active_cache: tuple[Array, Array] | None = None  # (failed() array, its active)
         self.energy_w = constraint_energy_weights(f)
         pairs = f.sensing_pairs
         self._pair_member = np.zeros((len(pairs), len(f.constraints)), dtype=bool)
@@ -288,7 +289,14 @@ class Perturbations:
     # ---------------------------------------------------------------- failure-aware metrics
     def active(self, failed: Array) -> Array:
         """(B, C) bool: constraints none of whose members has failed."""
-        return ~((failed.astype(np.int64) @ self._member_t) > 0)
+        cache = self._active_cache
+        if cache is not None and cache[0] is failed:  # failed()'s own read-only array
+            return cache[1]
+        out = ~((failed.astype(np.int64) @ self._member_t) > 0)
+        if self._failed_cache is not None and failed is self._failed_cache[1]:
+            out.flags.writeable = False
+            self._active_cache = (failed, out)
+        return out
 
     def update_infos(
         self, infos: dict[str, Array], sim: FormationSim, steps: Array, sat: Array
@@ -338,5 +346,5 @@ class Perturbations:
     @staticmethod
     def _pair_dist(q: Array, pairs: tuple[Array, Array]) -> Array:
         i, j = pairs
-        diff = q[:, j] - q[:, i]
+        diff = q.take(j, axis=1) - q.take(i, axis=1)  # = q[:, j] − q[:, i]
         return np.sqrt(np.einsum("bpi,bpi->bp", diff, diff))
