@@ -504,10 +504,11 @@ def test_formation_force_is_the_all_types_select_bit_for_bit(task, dtype):
     bad = good.copy().reshape(-1)
     hit = rng.integers(0, bad.size, bad.size // 10)
     bad[hit] = rng.choice(np.array([np.inf, -np.inf, np.nan, -0.0], dtype), hit.size)
-    for obs in (good, bad.reshape(good.shape)):
-        f = lay.unpack(obs)
-        kind = np.argmax(f["kind"], axis=-1)[..., None]
-        terms = [FORCE_TERMS[k](f, gains.damping(k)) for k in lay.kinds]
-        want = np.sum(np.select([kind == c for c in range(lay.n_kinds)], terms) * f["mask"], -2)
-        got = formation_force(lay, obs, gains)
-        assert got.dtype == want.dtype and got.tobytes() == want.tobytes()
+    with np.errstate(all="ignore"):  # the inf/NaN entries are the point
+        for obs in (good, bad.reshape(good.shape)):
+            f = lay.unpack(obs)
+            kind = np.argmax(f["kind"], axis=-1)[..., None]
+            terms = [FORCE_TERMS[k](f, gains.damping(k)) for k in lay.kinds]
+            want = np.sum(np.select([kind == c for c in range(lay.n_kinds)], terms) * f["mask"], -2)
+            got = formation_force(lay, obs, gains)
+            assert got.dtype == want.dtype and got.tobytes() == want.tobytes()
