@@ -88,12 +88,18 @@ DAMPING_GAIN: dict[str, str] = {
 }
 
 
+#: ``np.sum`` without its Python-level dispatch (the same ufunc reduction, so the same bits;
+#: the force terms run many small reductions per step).
+_sum = np.add.reduce
+
+
 def _dot(a: Array, b: Array) -> Array:
-    return np.sum(a * b, axis=-1, keepdims=True)
+    return _sum(a * b, axis=-1, keepdims=True)
 
 
 def _unit_and_norm(x: Array) -> tuple[Array, Array]:
-    r = np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), _TINY)
+    # |x| as np.linalg.norm computes it for real x and one axis: sqrt(Σ x²)
+    r = np.maximum(np.sqrt(_sum(x * x, axis=-1, keepdims=True)), _TINY)
     return x / r, r
 
 
@@ -172,11 +178,22 @@ def formation_force(layout: ObservationLayout, obs: Array, gains: Gains) -> Arra
     missing = [k for k in layout.kinds if k not in FORCE_TERMS]
     if missing:
         raise ValueError(f"no passivity law for constraint types {missing} (FORCE_TERMS)")
-    forces = np.select(
-        [kind == c for c in range(layout.n_kinds)],
-        [FORCE_TERMS[k](f, gains.damping(k)) for k in layout.kinds],
-    )
-    return np.sum(forces * mask, axis=-2)
+    # only the types some slot has (the argmax of its one-hot, so an empty or failure-masked
+    # slot, all zeros, counts as type 0): every slot still gets exactly its own type's term,
+    # computed on the same arrays, and masked slots still multiply it (0·inf stays NaN)
+    present = np.flatnonzero(np.bincount(kind.reshape(-1), minlength=layout.n_kinds)).tolist()
+    if not present:  # no slots at all (an empty batch)
+        present = list(range(layout.n_kinds))
+    kinds = layout.kinds
+    terms = [FORCE_TERMS[kinds[c]](f, gains.damping(kinds[c])) for c in present]
+    # np.select(kind == c, terms) without its broadcast_arrays: its dtype (the default 0
+    # takes part), the last term everywhere, then each other type where it is the slot's
+    shape = np.broadcast_shapes(kind.shape, *(t.shape for t in terms))
+    forces = np.empty(shape, dtype=np.result_type(*terms, 0))
+    forces[...] = terms[-1]
+    for c, term in zip(present[:-1], terms[:-1], strict=True):
+        np.copyto(forces, term, where=kind == c)
+    return _sum(forces * mask, axis=-2)
 
 
 def velocity_force(

@@ -315,24 +315,26 @@ class _SharedPolicyVecEnv(_BatchedTask):
         done = res.terminated | res.truncated
         obs = res.observations
         infos = self._info_dicts(res.infos)
-        trunc = res.truncated.tolist()
         self._episode_return += res.rewards
         self._episode_length += 1
-        elapsed = round(time.time() - self._t_start, 6)
-        for c in np.flatnonzero(done).tolist():
-            for i in range(n):  # bookkeeping for finished copies only, not physics
-                info = infos[c * n + i]
-                info["terminal_observation"] = obs[c, i].copy()
-                info["TimeLimit.truncated"] = trunc[c]
-            infos[c * n]["episode"] = {  # once per formation episode (SB3's Monitor layout)
-                "r": float(self._episode_return[c]),
-                "l": int(self._episode_length[c]),
-                "t": elapsed,
-            }
-        self._episode_return[done] = 0.0
-        self._episode_length[done] = 0
-        if done.any():  # terminal observations are copied out above; reset in the same step
-            self.engine.reset(indices=np.flatnonzero(done))
+        finished = np.flatnonzero(done).tolist()
+        if finished:  # bookkeeping for finished copies only, not physics
+            trunc = res.truncated.tolist()
+            elapsed = round(time.time() - self._t_start, 6)
+            for c in finished:
+                for i in range(n):
+                    info = infos[c * n + i]
+                    info["terminal_observation"] = obs[c, i].copy()
+                    info["TimeLimit.truncated"] = trunc[c]
+                infos[c * n]["episode"] = {  # once per formation episode (SB3's Monitor layout)
+                    "r": float(self._episode_return[c]),
+                    "l": int(self._episode_length[c]),
+                    "t": elapsed,
+                }
+            self._episode_return[done] = 0.0
+            self._episode_length[done] = 0
+            # terminal observations are copied out above; reset in the same step
+            self.engine.reset(indices=np.array(finished, dtype=np.intp))
             obs = self.engine.last_obs  # a fresh array: the step's, with the new starts' rows
         rewards = np.repeat(res.rewards, n)
         return obs.reshape(self.num_envs, -1), rewards, np.repeat(done, n), infos
@@ -340,10 +342,11 @@ class _SharedPolicyVecEnv(_BatchedTask):
     def _info_dicts(self, info: dict[str, Array]) -> list[dict[str, Any]]:
         """Per sub-environment info dicts: copy c's engine infos for each of its agents."""
         keys = list(info)
-        rows = zip(*(np.asarray(info[k], dtype=float).tolist() for k in keys), strict=True)
+        # one (keys, B) array and one tolist(); each sub-env gets its own copy of its copy's dict
+        rows = np.array([info[k] for k in keys], dtype=float).T.tolist()
         per_copy = [dict(zip(keys, vals, strict=True)) for vals in rows]
         n = self.n_agents
-        return [dict(per_copy[c]) for c in range(self.num_copies) for _ in range(n)]
+        return [d.copy() for d in per_copy for _ in range(n)]
 
     # ---------------------------------------------------------------- VecEnv plumbing
     def close(self) -> None:
