@@ -16,7 +16,8 @@ For every task × condition, each mode (same algorithm, budget and hyperparamete
 for every seed with ``train.py``'s trainer (a run that was killed is resumed from its
 checkpoint, a finished one is reused), then the baseline and every finished run are evaluated
 on the same seeded episodes (``reset(seed=EVAL_SEED + j)``, ``baselines.evaluate``); the
-per-episode results go to ``<runs>/eval/<task>-<conditions>.csv`` and the page
+per-episode results go to ``docs/data/rl_benchmark/<task>-<conditions>.csv`` (next to the
+page, committed with it: the page's data, and what a shipped policy must reproduce) and the page
 (:mod:`formation_rl.report`: goals, intervals, aggregates, curves, training cost, missing
 runs) is computed from them. ``--report-only`` trains nothing and lists unfinished runs as
 missing, so partial results can be committed as they come. A hand-written analysis between
@@ -70,6 +71,11 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 # =============================================================================== training
+def episodes_csv(doc: Path, task: str, cond: str) -> Path:
+    """The per-episode CSV of one (task, condition): the page's data, kept beside it."""
+    return doc.parent / "data" / "rl_benchmark" / f"{task}-{cond}.csv"
+
+
 def run_dir(root: Path, cfg: TrainConfig) -> Path:
     return root / cfg.name
 
@@ -304,8 +310,8 @@ through per-agent energy tanks (docs/theory.md §8); pure u = ū_act·a.
 **Evaluation.** The baseline and every run on the same {args.episodes} episodes, seeds
 {EVAL_SEED}…{EVAL_SEED + args.episodes - 1} (random starts), batched (baselines.evaluate);
 per-episode costs, terminations and successes are kept in
-`{args.runs}/eval/<task>-<conditions>.csv` and every statistic below is computed from those
-episodes. Why {BENCHMARK_EPISODES} by default: one batch of the evaluator
+`data/rl_benchmark/<task>-<conditions>.csv` beside this page, and every statistic below is
+computed from those episodes. Why {BENCHMARK_EPISODES} by default: one batch of the evaluator
 (baselines.evaluate.BATCH = {BATCH}), so a policy costs one batched pass, and with 3 seeds a
 paired comparison rests on {3 * BENCHMARK_EPISODES} (seed, episode) pairs, more than the 20
 the issue asks for so that the episode bootstrap is not carried by a handful of starts.
@@ -479,7 +485,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                     out = run_dir(args.runs, cfg)
                     runs.setdefault(mode, {})[seed] = out if is_finished(cfg, out) else None
             group = report.Group(task, cond, runs)
-            csv_path = args.runs / "eval" / f"{task}-{cond}.csv"
+            csv_path = episodes_csv(args.doc, task, cond)
             report.write_episodes(
                 csv_path, evaluate_group(task, cond, runs, args.episodes, env_kwargs)
             )

@@ -104,7 +104,7 @@ def check_pipeline(tmp_path: Path, tasks, conditions, modes) -> None:
         for cond in conditions:
             assert set(results[f"{task}/{cond}"]) == {"baseline", *modes}
             assert (doc.parent / "figures" / f"rl_benchmark_{task}_{cond}.png").is_file()
-            episodes = report.read_episodes(tmp_path / "runs" / "eval" / f"{task}-{cond}.csv")
+            episodes = report.read_episodes(bench.episodes_csv(doc, task, cond))
             for mode in modes:
                 exported = models / f"{task}-{cond}-{mode}-seed0"
                 assert sorted(p.name for p in exported.iterdir()) == [

@@ -1,7 +1,10 @@
-"""The trained policies shipped under models/ (README, "Shipped policies") load and run.
+"""The trained policies shipped under models/ (README, "Shipped policies") reproduce the
+benchmark's rows.
 
-One model of each mode present is loaded through ``baselines.evaluate`` on its own task and
-conditions; skipped, with the reason, while no models have been exported yet
+One model of each mode present is evaluated through ``baselines.evaluate`` on its own task and
+conditions, on the benchmark's episodes, and every episode's cost, termination and success
+must equal the row of ``docs/data/rl_benchmark/<task>-<conditions>.csv`` (the page's data)
+for that mode and seed. Skipped, with the reason, while no models have been exported yet
 (``python scripts/rl_benchmark.py --export-models models``)."""
 
 from __future__ import annotations
@@ -14,7 +17,9 @@ import pytest
 
 from formation_rl.runs import EXPORT_FILES, RUN_JSON
 
-MODELS = Path(__file__).resolve().parents[2] / "models"
+ROOT = Path(__file__).resolve().parents[2]
+MODELS = ROOT / "models"
+DATA = ROOT / "docs" / "data" / "rl_benchmark"
 
 
 def one_model_per_mode() -> list[Path]:
@@ -34,21 +39,30 @@ SHIPPED = one_model_per_mode()
     "(python scripts/rl_benchmark.py --export-models models)",
 )
 @pytest.mark.parametrize("model", SHIPPED, ids=lambda p: p.name)
-def test_shipped_model_loads_and_runs(model):
+def test_shipped_model_reproduces_its_benchmark_row(model):
     pytest.importorskip("stable_baselines3")
     from baselines.evaluate import evaluate
-    from formation_rl.config import EVAL_SEED
+    from formation_rl import report
 
     assert sorted(p.name for p in model.iterdir()) == sorted(EXPORT_FILES)
     cfg = json.loads((model / RUN_JSON).read_text())["config"]
     assert model.name == f"{cfg['task']}-{cfg['conditions']}-{cfg['mode']}-seed{cfg['seed']}"
+    table = DATA / f"{cfg['task']}-{cfg['conditions']}.csv"
+    assert table.is_file(), f"{model.name} is shipped but the page's data {table} is missing"
+    row = report.read_episodes(table)[cfg["mode"]]
+    assert cfg["seed"] in row.seeds, f"{table} has no row for {model.name}"
+    k = row.seeds.index(cfg["seed"])
+    seeds = row.episode_seeds
+    assert seeds == tuple(range(seeds[0], seeds[0] + len(seeds)))
     metrics = evaluate(
         cfg["task"],
         None,
-        episodes=2,
-        seed=EVAL_SEED,
+        episodes=len(seeds),
+        seed=seeds[0],
         policy=str(model),
         conditions=cfg["conditions"],
         env_kwargs=dict(cfg["env_kwargs"]),
     )
-    assert len(metrics) == 2 and np.all(np.isfinite([m.cost for m in metrics]))
+    np.testing.assert_allclose([m.cost for m in metrics], row.cost[k], rtol=1e-9)
+    assert [m.terminated for m in metrics] == row.terminated[k].tolist()
+    assert [m.success for m in metrics] == row.success[k].tolist()
