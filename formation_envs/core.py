@@ -15,10 +15,16 @@ of a state in one pass over the edges; from :data:`THREAD_MIN_COPIES` copies on 
 batch into contiguous slices, one per thread (numpy releases the GIL inside its kernels). Every
 quantity is computed row by row, so the threaded result equals the single-threaded one bit for
 bit (``tests/test_core.py``).
+
+``backend="numba"`` (or ``"auto"`` with numba installed; :func:`resolve_backend`) runs the same
+pass as one compiled kernel (:mod:`formation_envs.kernels_numba`, ``prange`` over the copies);
+the numpy code here stays the reference, and the kernel gives the same numbers bit for bit
+(``tests/test_kernels_numba.py``). numba is imported only when that backend is chosen.
 """
 
 from __future__ import annotations
 
+import importlib.util
 import os
 from concurrent.futures import ThreadPoolExecutor
 from functools import partial
@@ -28,7 +34,7 @@ from scipy.spatial import cKDTree
 
 from formation_envs.constraints import EdgeGroup, einsum, gather
 from formation_envs.dynamics import ZOHCoefficients, closed_loop_hamiltonian, zoh_apply
-from formation_envs.errors import ConfigError
+from formation_envs.errors import ConfigError, did_you_mean
 from formation_envs.formation import Formation
 from formation_envs.observation import ObservationBuilder
 
@@ -51,6 +57,12 @@ THREAD_MIN_COPIES = 16384
 SUM_CHECK_MIN = 1 << 14
 #: Environment variable overriding the default thread count (the cores this process may use).
 THREADS_ENV = "FORMATION_ENVS_THREADS"
+#: Environment variable overriding the default backend (:data:`BACKENDS`).
+BACKEND_ENV = "FORMATION_ENVS_BACKEND"
+#: The fused pass's implementations: ``"numpy"`` (the reference), ``"numba"`` (the compiled
+#: kernel, ``pip install 'formation-envs[fast]'``) and ``"auto"`` (numba when it is installed
+#: and implements every constraint type of the formation, else numpy).
+BACKENDS: tuple[str, ...] = ("auto", "numpy", "numba")
 #: The info quantities of the fused pass, in the order of ``engine.INFO_KEYS``.
 MEASURED_KEYS: tuple[str, ...] = (
     "hamiltonian",
@@ -90,6 +102,50 @@ def default_threads() -> int:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # pragma: no cover - platforms without sched_getaffinity
         return max(1, os.cpu_count() or 1)
+
+
+def numba_available() -> bool:
+    """Whether numba is installed (without importing it)."""
+    return importlib.util.find_spec("numba") is not None
+
+
+def resolve_backend(backend: str | None, formation: Formation) -> str:
+    """The backend ``"numpy"`` or ``"numba"`` that runs the fused pass of ``formation``.
+
+    ``backend``: one of :data:`BACKENDS`, or None for ``$FORMATION_ENVS_BACKEND`` (default
+    ``"auto"``). ``"numba"`` without numba installed, or for a formation with a constraint type
+    the kernels do not implement, is a :class:`~formation_envs.errors.ConfigError`."""
+    what = "backend"
+    if backend is None:
+        backend, what = os.environ.get(BACKEND_ENV, "auto"), BACKEND_ENV
+    if not isinstance(backend, str) or backend not in BACKENDS:
+        raise ConfigError(
+            f"{what} must be one of {list(BACKENDS)}, got {backend!r}"
+            f"{did_you_mean(backend, BACKENDS)}"
+        )
+    if backend == "numpy":
+        return backend
+    if not numba_available():
+        if backend == "auto":
+            return "numpy"
+        raise ConfigError(
+            f"{what}='numba' needs numba, which is not installed: "
+            "pip install 'formation-envs[fast]' (or choose backend='numpy')"
+        )
+    missing = [k for k in formation.groups if k not in NUMBA_KINDS]
+    if missing:
+        if backend == "auto":
+            return "numpy"
+        raise ConfigError(
+            f"{what}='numba' has no kernel for the constraint types {missing} of this "
+            f"formation (it implements {sorted(NUMBA_KINDS)}); choose backend='numpy'"
+        )
+    return "numba"
+
+
+#: The constraint types :mod:`formation_envs.kernels_numba` implements (kept here so that
+#: choosing a backend imports no numba).
+NUMBA_KINDS = frozenset({"displacement", "distance", "bearing", "angle", "signed_area"})
 
 
 def check_threads(threads: object, name: str = "threads") -> int:
@@ -347,8 +403,12 @@ class FormationSim:
         masses, friction: plant parameters m_i, D^r_i, each ``(B, N)``.
         target_velocity: v*, ``(B, d)``.
         dt: control period in seconds.
-        threads: threads of the fused pass (:meth:`measure`) from :data:`THREAD_MIN_COPIES`
-            copies on; default :func:`default_threads`. The results do not depend on it.
+        threads: threads of the fused pass (:meth:`measure`): the numpy backend's from
+            :data:`THREAD_MIN_COPIES` copies on, the numba kernel's from
+            ``kernels_numba.PARALLEL_MIN_COPIES``; default :func:`default_threads`. The
+            results do not depend on it.
+        backend: ``"numpy"``, ``"numba"`` or ``"auto"`` (:func:`resolve_backend`; default
+            ``$FORMATION_ENVS_BACKEND``, else ``"auto"``). The results do not depend on it.
     """
 
     def __init__(
@@ -359,9 +419,11 @@ class FormationSim:
         target_velocity: Array,
         dt: float,
         threads: int | None = None,
+        backend: str | None = None,
     ) -> None:
         self.formation = formation
         self.threads = default_threads() if threads is None else check_threads(threads)
+        self.backend = resolve_backend(backend, formation)
         self._masses = np.asarray(masses, dtype=float)
         self._friction = np.asarray(friction, dtype=float)
         self._target_velocity = np.asarray(target_velocity, dtype=float)
@@ -397,6 +459,12 @@ class FormationSim:
             for p in zip(g.tail.tolist(), g.head.tolist(), strict=True)
         }
         self._pairs_are_edges = edge_pairs == {tuple(p) for p in pairs.tolist()}
+        self._kernel = None  # the numba kernel's plan (kernels_numba.Plan), backend "numba"
+        if self.backend == "numba":
+            from formation_envs import kernels_numba  # imports numba: only on this backend
+
+            self._kernels = kernels_numba
+            self._kernel = kernels_numba.Plan.build(formation, self.obs_builder)
 
     # -------------------------------------------------------------- state (read-only views)
     @property
@@ -495,6 +563,9 @@ class FormationSim:
         m = self._m
         want_obs = obs_dtype is not None and (m.obs is None or m.obs.dtype != obs_dtype)
         bsz = self.num_envs
+        if self._kernel is not None:
+            self._measure_numba(m, obs_dtype if want_obs else None)
+            return
         if bsz < THREAD_MIN_COPIES or self.threads == 1:
             if want_obs:
                 m.obs, m.obs_finite = m.observations(obs_dtype)
@@ -529,6 +600,36 @@ class FormationSim:
             m.obs = m.obs_built = obs
             m.obs_finite = all(r[1] for r in results)
 
+    def _measure_numba(self, m: _Measured, obs_dtype: np.dtype | type | None) -> None:
+        """:meth:`measure` by the numba kernel (the same numbers)."""
+        if m.info_values is not None and obs_dtype is None:
+            return
+        c = np.ascontiguousarray
+        infos, obs, finite = self._kernels.measure(
+            self._kernel,
+            c(self._q),
+            c(self._qdot),
+            c(self._masses),
+            c(self._target_velocity),
+            obs_dtype,
+            self.threads,
+        )
+        if m.info_values is None:
+            m.__dict__["hamiltonian"] = infos[0]
+            m.__dict__["formation_error"] = infos[1]
+            m.__dict__["distances"] = (infos[2], infos[3], infos[4])
+            m.info_values = dict(zip(MEASURED_KEYS, infos, strict=True))
+        if obs is not None:
+            m.obs = m.obs_built = obs
+            m.obs_finite = bool(_all(finite))
+
+    def _measured(self) -> _Measured:
+        """This state's quantities; with the numba backend, after its fused pass."""
+        m = self._m
+        if self._kernel is not None and m.info_values is None:
+            self._measure_numba(m, None)
+        return m
+
     def infos(self) -> dict[str, Array]:
         """Every quantity of :data:`MEASURED_KEYS`, each ``(B,)``, in a new dict (from the
         fused pass, run without observations if it has not run for this state)."""
@@ -540,24 +641,24 @@ class FormationSim:
     def hamiltonian(self) -> Array:
         """H^cl = Σ_i |p_i − m_i v*|²/(2 m_i) + formation energy, ``(B,)`` (docs/theory.md §3;
         :func:`~formation_envs.dynamics.closed_loop_hamiltonian`)."""
-        return self._m.hamiltonian
+        return self._measured().hamiltonian
 
     def formation_error(self) -> Array:
         """max |e| over all constraints, ``(B,)``."""
-        return self._m.formation_error
+        return self._measured().formation_error
 
     def velocity_error(self) -> Array:
         """max_i |q̇_i − v*|, ``(B,)``."""
-        return self._m.distances[0]
+        return self._measured().distances[0]
 
     def min_distance(self) -> Array:
         """Smallest distance between any two agents, ``(B,)`` (exact for every N)."""
-        return self._m.distances[1]
+        return self._measured().distances[1]
 
     def min_constraint_distance(self) -> Array:
         """Smallest distance between two agents sharing a constraint, ``(B,)``: where bearings
         and angles become undefined (the termination test)."""
-        return self._m.distances[2]
+        return self._measured().distances[2]
 
     def all_finite(self) -> bool:
         """Whether q and q̇ of every copy are finite (one pass each)."""

@@ -1,0 +1,600 @@
+"""The optional numba fast path of the fused pass (``backend="numba"``; ``pip install
+'formation-envs[fast]'``): every info quantity of :data:`~formation_envs.core.MEASURED_KEYS`
+and the observations of B copies in one compiled call, copy by copy (``prange`` over the
+copies from :data:`PARALLEL_MIN_COPIES` on, on ``threads`` threads).
+
+The numpy code of :mod:`formation_envs.core` stays the reference: this module repeats its
+arithmetic operation by operation (no ``fastmath``, no FMA contraction), so the results are the
+same numbers bit for bit: squared norms summed as numpy's ``einsum`` sums them (2-D: x₀² + x₁²;
+3-D: (x₀² + x₂²) + x₁², its two-lane order), sums over agents and constraints in numpy's
+pairwise order (:func:`_pairwise`), float32 observations rounded from the same float64
+values (``tests/test_kernels_numba.py``). For H^cl = ½ Σ_i m_i |ξ_i|² + Σ_g w_g Σ |e|²
+(docs/theory.md §3), e per type (§2): displacement z − z*, distance |z|² − d*², bearing
+z/|z| − s*, angle cos θ − cos θ*, signed area ½ (q_j − q_i) × (q_k − q_i) − A*.
+
+Importing this module imports numba and loads (or, the first time, compiles) the kernels:
+:mod:`formation_envs.core` does so only when the numba backend is chosen. Compiled code is
+cached on disk (``cache=True``), so only the first process pays the compile time.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+from numba import njit, prange
+
+from formation_envs.constraints import TINY, EdgeGroup
+from formation_envs.formation import Formation
+from formation_envs.observation import ObservationBuilder
+
+Array = np.ndarray
+
+#: Constraint types the kernels implement, and their codes in the plan tables.
+KIND_CODES: dict[str, int] = {
+    "displacement": 0,
+    "distance": 1,
+    "bearing": 2,
+    "angle": 3,
+    "signed_area": 4,
+}
+#: From this many copies on the kernel runs over the copies on ``threads`` threads (below, the
+#: serial kernel: a parallel launch costs more than it saves).
+PARALLEL_MIN_COPIES = 256
+#: Up to this many agents the smallest distance checks every pair; above, a sweep along x.
+ALL_PAIRS_MAX = 32
+
+# meta[...] indices of the plan's integer settings
+_D, _K, _SIZE, _SLOT, _OFF_ERR, _OFF_R1, _OFF_R2, _HAS_O2, _SCALAR, _NPAIRS = range(10)
+
+
+def unsupported(formation: Formation) -> list[str]:
+    """The constraint types of ``formation`` the kernels do not implement."""
+    return [k for k in formation.groups if k not in KIND_CODES]
+
+
+@dataclass(frozen=True)
+class Plan:
+    """The tables of one formation the kernels read (built once per simulator).
+
+    ``cons`` (M, 4): kind code and members (tail, head | vertex, b, c | i, j, k) of every
+    constraint, groups in formation order; ``ctarget`` (M, d): z*, (d*², 0…), s*, (cos θ*, 0…)
+    or (A*, 0…); ``groups`` (G, 3): kind code, first constraint, count; ``gweight`` (G,): w_g;
+    ``pairs`` (P, 2): sensing pairs; ``rows`` (R, 5): the observation's stacked error rows
+    (source: 0 a constraint's error, 1 an incidence's own slot error; then the constraint or
+    kind code, agent, other1, other2), ``rvertex``/``rtarget`` (R,) their is_vertex and target
+    (incidence rows); ``slots`` (N·K, 3): other1, other2, error row of every slot and
+    ``sign`` (N·K,) its error sign; ``template``: the static observation per dtype.
+    """
+
+    meta: Array
+    cons: Array
+    ctarget: Array
+    groups: Array
+    gweight: Array
+    pairs: Array
+    rows: Array
+    rvertex: Array
+    rtarget: Array
+    slots: Array
+    sign: Array
+    templates: dict
+
+    @classmethod
+    def build(cls, formation: Formation, builder: ObservationBuilder) -> Plan:
+        d = formation.dim
+        cons, ctarget, groups, gweight = [], [], [], []
+        start = {}
+        for kind, g in formation.groups.items():
+            code = KIND_CODES[kind]
+            start[kind] = len(cons)
+            groups.append((code, len(cons), g.size))
+            gweight.append(g.spec_type.energy_weight)
+            if isinstance(g, EdgeGroup):
+                members = np.stack([g.tail, g.head, g.head], axis=1)
+                target = g._target_sq if kind == "distance" else g.target
+            elif kind == "angle":
+                members = np.stack([g.vertex, g.b, g.c], axis=1)
+                target = g.target
+            else:
+                members = np.stack([g.i, g.j, g.k], axis=1)
+                target = g.target
+            for m in range(g.size):
+                cons.append((code, *members[m].tolist()))
+                t = np.zeros(d)
+                tm = np.asarray(target[m], dtype=float).reshape(-1)
+                t[: tm.size] = tm
+                ctarget.append(t)
+        plan = builder._plan
+        rows, rvertex, rtarget = [], [], []
+        for kind, inc, _ in plan.blocks:
+            g = formation.groups[kind]
+            if isinstance(g, EdgeGroup):
+                for m in range(g.size):
+                    rows.append((0, start[kind] + m, 0, 0, 0))
+                    rvertex.append(False)
+                    rtarget.append(0.0)
+            else:
+                for r in range(len(inc.agent)):
+                    a, o1, o2 = int(inc.agent[r]), int(inc.other1[r]), int(inc.other2[r])
+                    rows.append((1, KIND_CODES[kind], a, o1, o2))
+                    rvertex.append(bool(inc.is_vertex[r]))
+                    rtarget.append(float(inc.target[r, 0]))
+        lay = builder.layout
+        off = lay.slot_offsets
+        other2 = plan.agent if plan.other2 is None else plan.other2
+        sign = np.ones(len(plan.agent)) if plan.err_sign is None else plan.err_sign[:, 0]
+        pairs = formation.sensing_pairs
+        meta = np.array(
+            [
+                d,
+                lay.max_degree,
+                lay.size,
+                lay.slot_size,
+                off["error"].start,
+                off["r1"].start,
+                off["r2"].start,
+                plan.other2 is not None,
+                bool(plan.scalar_error),
+                len(pairs),
+            ],
+            dtype=np.int64,
+        )
+        return cls(
+            meta=meta,
+            cons=np.array(cons, dtype=np.int64).reshape(-1, 4),
+            ctarget=np.array(ctarget, dtype=float).reshape(-1, d),
+            groups=np.array(groups, dtype=np.int64).reshape(-1, 3),
+            gweight=np.array(gweight, dtype=float),
+            pairs=np.ascontiguousarray(pairs, dtype=np.int64).reshape(-1, 2),
+            rows=np.array(rows, dtype=np.int64).reshape(-1, 5),
+            rvertex=np.array(rvertex, dtype=np.bool_),
+            rtarget=np.array(rtarget, dtype=float),
+            slots=np.stack([plan.other1, other2, plan.err_index], axis=1).astype(np.int64),
+            sign=np.ascontiguousarray(sign, dtype=float),
+            templates={dt: np.ascontiguousarray(t) for dt, t in plan.templates.items()},
+        )
+
+
+# ------------------------------------------------------------------------------ kernels
+@njit(cache=True)
+def _block(a: Array, lo: int, n: int) -> float:
+    """Σ a[lo:lo+n] for n ≤ 128 in numpy's order: left to right below 8 numbers, else 8
+    accumulators, combined pairwise, then the rest left to right."""
+    if n < 8:
+        res = 0.0
+        for i in range(lo, lo + n):
+            res += a[i]
+        return res
+    r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
+    r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
+    i = 8
+    stop = n - n % 8
+    while i < stop:
+        r0 += a[lo + i]
+        r1 += a[lo + i + 1]
+        r2 += a[lo + i + 2]
+        r3 += a[lo + i + 3]
+        r4 += a[lo + i + 4]
+        r5 += a[lo + i + 5]
+        r6 += a[lo + i + 6]
+        r7 += a[lo + i + 7]
+        i += 8
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < n:
+        res += a[lo + i]
+        i += 1
+    return res
+
+
+@njit(cache=True)
+def _pairwise(a: Array, lo: int, n: int) -> float:
+    """Σ a[lo:lo+n] in numpy's order (``np.add.reduce``'s pairwise summation): blocks of up to
+    128 numbers (:func:`_block`), above that the sum of the two halves (the first a multiple
+    of 8 long). numpy recurses; this walks the same tree with an explicit stack (a recursive
+    function breaks numba's on-disk cache)."""
+    if n <= 128:
+        return _block(a, lo, n)
+    los = np.empty(64, np.int64)
+    ns = np.empty(64, np.int64)
+    phase = np.zeros(64, np.int64)  # 0: not split yet; 1: left half running; 2: right half
+    left = np.empty(64)
+    top = 0
+    los[0], ns[0] = lo, n
+    while True:
+        m = ns[top]
+        if phase[top] == 0 and m > 128:  # split: run the left half first
+            phase[top] = 1
+            h = m // 2
+            h -= h % 8
+            los[top + 1], ns[top + 1], phase[top + 1] = los[top], h, 0
+            top += 1
+            continue
+        val = _block(a, los[top], m)
+        top -= 1
+        while top >= 0:  # hand the value up until some frame still has a right half to run
+            if phase[top] == 1:
+                left[top] = val
+                phase[top] = 2
+                h = ns[top] // 2
+                h -= h % 8
+                los[top + 1], ns[top + 1], phase[top + 1] = los[top] + h, ns[top] - h, 0
+                top += 1
+                break
+            val = left[top] + val
+            top -= 1
+        if top < 0:
+            return val
+
+
+@njit(cache=True)
+def _sq(x0: float, x1: float, x2: float, d: int) -> float:
+    """|x|² as numpy's ``einsum('…i,…i')`` sums it (3-D: its two lanes, (x₀² + x₂²) + x₁²)."""
+    if d == 2:
+        return x0 * x0 + x1 * x1
+    return (x0 * x0 + x2 * x2) + x1 * x1
+
+
+@njit(cache=True)
+def _sq_seq(x0: float, x1: float, x2: float, d: int) -> float:
+    """|x|² as ``np.add.reduce`` over the last axis sums it (left to right)."""
+    if d == 2:
+        return x0 * x0 + x1 * x1
+    return (x0 * x0 + x1 * x1) + x2 * x2
+
+
+@njit(cache=True)
+def _max(a: float, b: float) -> float:
+    """``np.maximum``: NaN if either is NaN."""
+    if a != a or b != b:
+        return np.nan
+    return a if a >= b else b
+
+
+@njit(cache=True)
+def _min(a: float, b: float) -> float:
+    """``np.minimum``: NaN if either is NaN."""
+    if a != a or b != b:
+        return np.nan
+    return a if a <= b else b
+
+
+@njit(cache=True)
+def _copy(
+    b,
+    q,
+    qdot,
+    masses,
+    vstar,
+    meta,
+    cons,
+    ctarget,
+    groups,
+    gweight,
+    pairs,
+    rows,
+    rvertex,
+    rtarget,
+    slots,
+    sign,
+    template,
+    obs,
+    infos,
+    finite,
+    want_obs,
+):
+    """Copy ``b``: infos[:, b] (H^cl, max |e|, max |ξ_i|, min distance, min constraint
+    distance) and, with ``want_obs``, obs[b] and finite[b]."""
+    n = q.shape[1]
+    d = meta[_D]
+    qb, vb = q[b], qdot[b]
+    # ξ_i = q̇_i − v*, |ξ_i|², ½ Σ_i m_i |ξ_i|²
+    xi = np.empty((n, 3))
+    kin = np.empty(n)
+    vmax = -np.inf
+    for i in range(n):
+        x0 = vb[i, 0] - vstar[b, 0]
+        x1 = vb[i, 1] - vstar[b, 1]
+        x2 = vb[i, 2] - vstar[b, 2] if d == 3 else 0.0
+        xi[i, 0], xi[i, 1], xi[i, 2] = x0, x1, x2
+        s = _sq(x0, x1, x2, d)
+        kin[i] = masses[b, i] * s
+        vmax = s if i == 0 else _max(vmax, s)
+    # errors e of every constraint (scalar ones in column 0) and the squares of the energy
+    m_all = cons.shape[0]
+    err = np.zeros((m_all, 3))
+    sq = np.empty(m_all * 3)
+    energy = 0.0
+    worst = -np.inf
+    first = True
+    for g in range(groups.shape[0]):
+        code, lo, cnt = groups[g, 0], groups[g, 1], groups[g, 2]
+        vector = code == 0 or code == 2
+        for m in range(lo, lo + cnt):
+            a, h, c = cons[m, 1], cons[m, 2], cons[m, 3]
+            if code <= 2:  # edge z = q_head − q_tail
+                z0 = qb[h, 0] - qb[a, 0]
+                z1 = qb[h, 1] - qb[a, 1]
+                z2 = qb[h, 2] - qb[a, 2] if d == 3 else 0.0
+                if code == 0:
+                    err[m, 0] = z0 - ctarget[m, 0]
+                    err[m, 1] = z1 - ctarget[m, 1]
+                    if d == 3:
+                        err[m, 2] = z2 - ctarget[m, 2]
+                elif code == 1:
+                    err[m, 0] = _sq(z0, z1, z2, d) - ctarget[m, 0]
+                else:
+                    r = max(np.sqrt(_sq(z0, z1, z2, d)), TINY)
+                    err[m, 0] = z0 / r - ctarget[m, 0]
+                    err[m, 1] = z1 / r - ctarget[m, 1]
+                    if d == 3:
+                        err[m, 2] = z2 / r - ctarget[m, 2]
+            elif code == 3:  # angle at a between h (= b) and c, 2-D
+                u0, u1 = qb[h, 0] - qb[a, 0], qb[h, 1] - qb[a, 1]
+                w0, w1 = qb[c, 0] - qb[a, 0], qb[c, 1] - qb[a, 1]
+                ru = max(np.sqrt(u0 * u0 + u1 * u1), TINY)
+                rw = max(np.sqrt(w0 * w0 + w1 * w1), TINY)
+                err[m, 0] = ((u0 / ru) * (w0 / rw) + (u1 / ru) * (w1 / rw)) - ctarget[m, 0]
+            else:  # signed area of (a, h, c) = (i, j, k), 2-D
+                u0, u1 = qb[h, 0] - qb[a, 0], qb[h, 1] - qb[a, 1]
+                w0, w1 = qb[c, 0] - qb[a, 0], qb[c, 1] - qb[a, 1]
+                err[m, 0] = 0.5 * (u0 * w1 - u1 * w0) - ctarget[m, 0]
+            if vector:
+                mag = np.sqrt(_sq(err[m, 0], err[m, 1], err[m, 2], d))
+            else:
+                mag = abs(err[m, 0])
+            worst = mag if first else _max(worst, mag)
+            first = False
+        # energy w_g Σ |e|² over the group's (M_g[, d]) errors, flattened row-major
+        k = 0
+        width = d if vector else 1
+        for m in range(lo, lo + cnt):
+            for j in range(width):
+                sq[k] = err[m, j] * err[m, j]
+                k += 1
+        part = gweight[g] * _pairwise(sq, 0, k)
+        energy = part if g == 0 else energy + part
+    infos[0, b] = 0.5 * _pairwise(kin, 0, n) + energy
+    infos[1, b] = worst
+    infos[2, b] = np.sqrt(vmax)
+    # smallest squared distance between constraint partners, then between any two agents
+    best_c = np.inf
+    for p in range(meta[_NPAIRS]):
+        i, j = pairs[p, 0], pairs[p, 1]
+        s = _sq(qb[j, 0] - qb[i, 0], qb[j, 1] - qb[i, 1], qb[j, 2] - qb[i, 2] if d == 3 else 0.0, d)
+        best_c = s if p == 0 else _min(best_c, s)
+    best = best_c
+    if n <= ALL_PAIRS_MAX:
+        for i in range(n):
+            for j in range(i + 1, n):
+                s = _sq(
+                    qb[j, 0] - qb[i, 0],
+                    qb[j, 1] - qb[i, 1],
+                    qb[j, 2] - qb[i, 2] if d == 3 else 0.0,
+                    d,
+                )
+                best = _min(best, s)
+    else:  # sweep along x: a pair whose x-gap² reaches the best so far cannot beat it
+        order = np.argsort(qb[:, 0])
+        for ii in range(n):
+            i = order[ii]
+            for jj in range(ii + 1, n):
+                j = order[jj]
+                gap = qb[j, 0] - qb[i, 0]
+                if not gap * gap < best:
+                    break
+                s = _sq(gap, qb[j, 1] - qb[i, 1], qb[j, 2] - qb[i, 2] if d == 3 else 0.0, d)
+                best = _min(best, s)
+    infos[3, b] = np.sqrt(best)
+    infos[4, b] = np.sqrt(best_c)
+    if not want_obs:
+        return
+    # the observation's stacked error rows (R + 1, d): edge errors, incidence slot errors, 0
+    n_rows = rows.shape[0]
+    rv = np.zeros((n_rows + 1, 3))
+    for r in range(n_rows):
+        if rows[r, 0] == 0:
+            m = rows[r, 1]
+            rv[r, 0], rv[r, 1], rv[r, 2] = err[m, 0], err[m, 1], err[m, 2]
+            continue
+        a, o1, o2 = rows[r, 2], rows[r, 3], rows[r, 4]
+        r10, r11 = qb[o1, 0] - qb[a, 0], qb[o1, 1] - qb[a, 1]
+        r20, r21 = qb[o2, 0] - qb[a, 0], qb[o2, 1] - qb[a, 1]
+        if rows[r, 1] == 3:  # angle from a member: cos ∠(va, vb) − cos θ*
+            if rvertex[r]:
+                a0, a1, b0, b1 = r10, r11, r20, r21
+            else:
+                a0, a1, b0, b1 = -r10, -r11, r20 - r10, r21 - r11
+            na = max(np.sqrt(_sq_seq(a0, a1, 0.0, 2)), TINY)
+            nb = max(np.sqrt(_sq_seq(b0, b1, 0.0, 2)), TINY)
+            rv[r, 0] = ((a0 / na) * (b0 / nb) + (a1 / na) * (b1 / nb)) - rtarget[r]
+        else:  # signed area: ½ r1 × r2 − A*
+            rv[r, 0] = 0.5 * (r10 * r21 - r11 * r20) - rtarget[r]
+    size, k_deg, slot = meta[_SIZE], meta[_K], meta[_SLOT]
+    off_e, off_1, off_2 = meta[_OFF_ERR], meta[_OFF_R1], meta[_OFF_R2]
+    has_o2, scalar = meta[_HAS_O2] != 0, meta[_SCALAR] != 0
+    ob = obs[b]
+    ok = True
+    for i in range(n):
+        for c in range(size):
+            ob[i, c] = template[i, c]
+        for c in range(d):
+            ob[i, c] = xi[i, c]
+        for s in range(k_deg):
+            p = i * k_deg + s
+            base = d + s * slot
+            o1 = slots[p, 0]
+            for c in range(d):
+                ob[i, base + off_1 + c] = qb[o1, c] - qb[i, c]
+                ob[i, base + off_1 + d + c] = vb[o1, c] - vb[i, c]
+            if has_o2:
+                o2 = slots[p, 1]
+                for c in range(d):
+                    ob[i, base + off_2 + c] = qb[o2, c] - qb[i, c]
+                    ob[i, base + off_2 + d + c] = vb[o2, c] - vb[i, c]
+            r = slots[p, 2]
+            if scalar:
+                ob[i, base + off_e] = rv[r, 0]
+            else:
+                for c in range(d):
+                    ob[i, base + off_e + c] = rv[r, c] * sign[p]
+        for c in range(size):
+            x = ob[i, c]
+            if not (x - x == 0.0):  # NaN or ±inf
+                ok = False
+    finite[b] = ok
+
+
+@njit(cache=True)
+def _measure_serial(
+    q,
+    qdot,
+    masses,
+    vstar,
+    meta,
+    cons,
+    ctarget,
+    groups,
+    gweight,
+    pairs,
+    rows,
+    rvertex,
+    rtarget,
+    slots,
+    sign,
+    template,
+    obs,
+    infos,
+    finite,
+    want_obs,
+):
+    for b in range(q.shape[0]):
+        _copy(
+            b,
+            q,
+            qdot,
+            masses,
+            vstar,
+            meta,
+            cons,
+            ctarget,
+            groups,
+            gweight,
+            pairs,
+            rows,
+            rvertex,
+            rtarget,
+            slots,
+            sign,
+            template,
+            obs,
+            infos,
+            finite,
+            want_obs,
+        )
+
+
+@njit(cache=True, parallel=True)
+def _measure_parallel(
+    q,
+    qdot,
+    masses,
+    vstar,
+    meta,
+    cons,
+    ctarget,
+    groups,
+    gweight,
+    pairs,
+    rows,
+    rvertex,
+    rtarget,
+    slots,
+    sign,
+    template,
+    obs,
+    infos,
+    finite,
+    want_obs,
+):
+    for b in prange(q.shape[0]):
+        _copy(
+            b,
+            q,
+            qdot,
+            masses,
+            vstar,
+            meta,
+            cons,
+            ctarget,
+            groups,
+            gweight,
+            pairs,
+            rows,
+            rvertex,
+            rtarget,
+            slots,
+            sign,
+            template,
+            obs,
+            infos,
+            finite,
+            want_obs,
+        )
+
+
+def measure(
+    plan: Plan,
+    q: Array,
+    qdot: Array,
+    masses: Array,
+    target_velocity: Array,
+    obs_dtype: np.dtype | None,
+    threads: int,
+) -> tuple[Array, Array | None, Array | None]:
+    """The fused pass of B copies: ``infos`` (5, B) in :data:`MEASURED_KEYS` order and, unless
+    ``obs_dtype`` is None, the observations (B, N, size) and per-copy finiteness (B,)."""
+    bsz, n = q.shape[:2]
+    infos = np.empty((5, bsz))
+    if obs_dtype is None:
+        obs = np.empty((0, n, int(plan.meta[_SIZE])), np.float32)
+        finite = np.empty(0, np.bool_)
+        template = plan.templates[np.dtype(np.float32)]
+    else:
+        dt = np.dtype(obs_dtype)
+        template = plan.templates.get(dt)
+        if template is None:
+            template = plan.templates[np.dtype(np.float64)].astype(dt)
+        obs = np.empty((bsz, n, int(plan.meta[_SIZE])), dt)
+        finite = np.empty(bsz, np.bool_)
+    args = (
+        q,
+        qdot,
+        masses,
+        target_velocity,
+        plan.meta,
+        plan.cons,
+        plan.ctarget,
+        plan.groups,
+        plan.gweight,
+        plan.pairs,
+        plan.rows,
+        plan.rvertex,
+        plan.rtarget,
+        plan.slots,
+        plan.sign,
+        template,
+        obs,
+        infos,
+        finite,
+        obs_dtype is not None,
+    )
+    if bsz >= PARALLEL_MIN_COPIES and threads > 1:
+        numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
+        _measure_parallel(*args)
+    else:
+        _measure_serial(*args)
+    if obs_dtype is None:
+        return infos, None, None
+    return infos, obs, finite
