@@ -165,6 +165,10 @@ class Engine:
         threads: threads of the simulator's fused pass (infos and observations) for large
             batches; default: the cores available (:func:`~formation_envs.core.default_threads`,
             ``$FORMATION_ENVS_THREADS``). Results do not depend on it.
+        backend: the fused pass's implementation, ``"numpy"`` (the reference), ``"numba"``
+            (the compiled kernel, ``pip install 'formation-envs[fast]'``) or ``"auto"``
+            (:func:`~formation_envs.core.resolve_backend`; default ``$FORMATION_ENVS_BACKEND``,
+            else ``"auto"``). Results do not depend on it.
 
     Besides the state in ``sim`` (``sim.masses``/``sim.friction`` are the *true* plant values,
     which differ from ``config.masses``/``config.friction`` under model mismatch), the engine
@@ -173,7 +177,13 @@ class Engine:
     :class:`~formation_envs.perturbations.Perturbations`, ``None`` when every condition is off).
     """
 
-    def __init__(self, config: EnvConfig, num_envs: int = 1, threads: int | None = None) -> None:
+    def __init__(
+        self,
+        config: EnvConfig,
+        num_envs: int = 1,
+        threads: int | None = None,
+        backend: str | None = None,
+    ) -> None:
         if isinstance(num_envs, bool) or not isinstance(num_envs, int | np.integer) or num_envs < 1:
             raise ConfigError(f"num_envs must be a positive integer, got {num_envs!r}")
         self.config = config
@@ -186,6 +196,7 @@ class Engine:
             np.broadcast_to(config.target_velocity, (b, d)).copy(),
             config.dt,
             threads=threads,
+            backend=backend,
         )
         self.layout = config.layout
         self.rngs = [np.random.default_rng() for _ in range(b)]

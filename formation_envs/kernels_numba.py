@@ -41,7 +41,10 @@ KIND_CODES: dict[str, int] = {
 }
 #: From this many copies on the kernel runs over the copies on ``threads`` threads (below, the
 #: serial kernel: a parallel launch costs more than it saves).
-PARALLEL_MIN_COPIES = 256
+PARALLEL_MIN_COPIES = 16384
+#: The parallel kernel splits the copies into this many slices per thread (scheduled as the
+#: threading layer does; more slices even out a thread that starts late).
+CHUNKS_PER_THREAD = 4
 #: Up to this many agents the smallest distance checks every pair; above, a sweep along x.
 ALL_PAIRS_MAX = 32
 
@@ -65,7 +68,9 @@ class Plan:
     (source: 0 a constraint's error, 1 an incidence's own slot error; then the constraint or
     kind code, agent, other1, other2), ``rvertex``/``rtarget`` (R,) their is_vertex and target
     (incidence rows); ``slots`` (N·K, 3): other1, other2, error row of every slot and
-    ``sign`` (N·K,) its error sign; ``template``: the static observation per dtype.
+    ``sign`` (N·K,) its error sign. Observation entry k of agent row (N·size) is
+    ``src[plus[k]] − src[minus[k]]``, ``src`` = [0 | the static observation (``src0``) | q | q̇
+    | ξ | the signed error field of every slot (N·K·d)], x − 0 = x exactly.
     """
 
     meta: Array
@@ -79,7 +84,9 @@ class Plan:
     rtarget: Array
     slots: Array
     sign: Array
-    templates: dict
+    src0: Array
+    plus: Array
+    minus: Array
 
     @classmethod
     def build(cls, formation: Formation, builder: ObservationBuilder) -> Plan:
@@ -123,9 +130,13 @@ class Plan:
                     rtarget.append(float(inc.target[r, 0]))
         lay = builder.layout
         off = lay.slot_offsets
+        # the kernel writes a slot as [static fields | error | r1 | w1 | r2 | w2], each d wide
+        assert off["error"].start == off["target"].stop and off["r1"].start == off["error"].stop
+        assert off["r2"].start == off["r1"].start + 2 * d and lay.slot_size == off["r2"].stop + d
         other2 = plan.agent if plan.other2 is None else plan.other2
         sign = np.ones(len(plan.agent)) if plan.err_sign is None else plan.err_sign[:, 0]
         pairs = formation.sensing_pairs
+        src0, plus, minus = _gather_tables(formation, builder)
         meta = np.array(
             [
                 d,
@@ -153,12 +164,47 @@ class Plan:
             rtarget=np.array(rtarget, dtype=float),
             slots=np.stack([plan.other1, other2, plan.err_index], axis=1).astype(np.int64),
             sign=np.ascontiguousarray(sign, dtype=float),
-            templates={dt: np.ascontiguousarray(t) for dt, t in plan.templates.items()},
+            src0=src0,
+            plus=plus,
+            minus=minus,
         )
 
 
+def _gather_tables(formation: Formation, builder: ObservationBuilder) -> tuple[Array, Array, Array]:
+    """``src0`` and the ``plus``/``minus`` index of every entry of the flattened agent rows
+    (N·size) into the source vector (see :class:`Plan`): the same fields as the numpy builder
+    writes (``ObservationBuilder.build_from_errors``), each one as a difference."""
+    lay, plan = builder.layout, builder._plan
+    n, d, k_deg, size = formation.n_agents, formation.dim, lay.max_degree, lay.size
+    off = lay.slot_offsets
+    template = plan.templates[np.dtype(np.float64)]
+    src0 = np.zeros(1 + n * size + 3 * n * d + n * k_deg * d)
+    src0[1 : 1 + n * size] = template.reshape(-1)
+    q0 = 1 + n * size
+    v0, x0, e0 = q0 + n * d, q0 + 2 * n * d, q0 + 3 * n * d
+    plus = (1 + np.arange(n * size)).reshape(n, size)  # default: the template's entry
+    minus = np.zeros((n, size), dtype=np.int64)
+    for i in range(n):
+        plus[i, :d] = x0 + i * d + np.arange(d)  # ξ_i
+        for s in range(k_deg):
+            p, base = i * k_deg + s, d + s * lay.slot_size
+            err = base + off["error"].start
+            width = 1 if plan.scalar_error else d  # scalar errors: (e, template 0 …)
+            plus[i, err : err + width] = e0 + p * d + np.arange(width)
+            others = [("r1", plan.other1)] + (
+                [("r2", plan.other2)] if plan.other2 is not None else []
+            )
+            for name, other in others:
+                o = int(other[p])
+                for first, start in ((off[name].start, q0), (off[name].start + d, v0)):
+                    cols = base + first + np.arange(d)
+                    plus[i, cols] = start + o * d + np.arange(d)
+                    minus[i, cols] = start + i * d + np.arange(d)
+    return src0, plus.reshape(-1).astype(np.int64), minus.reshape(-1)
+
+
 # ------------------------------------------------------------------------------ kernels
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _block(a: Array, lo: int, n: int) -> float:
     """Σ a[lo:lo+n] for n ≤ 128 in numpy's order: left to right below 8 numbers, else 8
     accumulators, combined pairwise, then the rest left to right."""
@@ -188,7 +234,7 @@ def _block(a: Array, lo: int, n: int) -> float:
     return res
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _pairwise(a: Array, lo: int, n: int) -> float:
     """Σ a[lo:lo+n] in numpy's order (``np.add.reduce``'s pairwise summation): blocks of up to
     128 numbers (:func:`_block`), above that the sum of the two halves (the first a multiple
@@ -261,8 +307,9 @@ def _min(a: float, b: float) -> float:
 
 
 @njit(cache=True)
-def _copy(
-    b,
+def _copies(
+    lo,
+    hi,
     q,
     qdot,
     masses,
@@ -278,172 +325,173 @@ def _copy(
     rtarget,
     slots,
     sign,
-    template,
+    src0,
+    plus,
+    minus,
     obs,
     infos,
     finite,
     want_obs,
 ):
-    """Copy ``b``: infos[:, b] (H^cl, max |e|, max |ξ_i|, min distance, min constraint
-    distance) and, with ``want_obs``, obs[b] and finite[b]."""
-    n = q.shape[1]
-    d = meta[_D]
-    qb, vb = q[b], qdot[b]
-    # ξ_i = q̇_i − v*, |ξ_i|², ½ Σ_i m_i |ξ_i|²
-    xi = np.empty((n, 3))
+    """Copies lo … hi − 1: infos[:, b] (H^cl, max |e|, max |ξ_i|, min distance, min
+    constraint distance) and, with ``want_obs``, obs[b] and finite[b]. One function body, no
+    per-copy call or view: numba counts references to every array a call or a view takes,
+    atomically, which costs more than a copy's arithmetic."""
+    n, m_all, d = q.shape[1], cons.shape[0], meta[_D]
+    k_deg = meta[_K]
+    n_rows = rows.shape[0]
+    xi = np.zeros((n, 3))  # scratch; err and rv stay zero where no copy writes
     kin = np.empty(n)
-    vmax = -np.inf
-    for i in range(n):
-        x0 = vb[i, 0] - vstar[b, 0]
-        x1 = vb[i, 1] - vstar[b, 1]
-        x2 = vb[i, 2] - vstar[b, 2] if d == 3 else 0.0
-        xi[i, 0], xi[i, 1], xi[i, 2] = x0, x1, x2
-        s = _sq(x0, x1, x2, d)
-        kin[i] = masses[b, i] * s
-        vmax = s if i == 0 else _max(vmax, s)
-    # errors e of every constraint (scalar ones in column 0) and the squares of the energy
-    m_all = cons.shape[0]
     err = np.zeros((m_all, 3))
     sq = np.empty(m_all * 3)
-    energy = 0.0
-    worst = -np.inf
-    first = True
-    for g in range(groups.shape[0]):
-        code, lo, cnt = groups[g, 0], groups[g, 1], groups[g, 2]
-        vector = code == 0 or code == 2
-        for m in range(lo, lo + cnt):
-            a, h, c = cons[m, 1], cons[m, 2], cons[m, 3]
-            if code <= 2:  # edge z = q_head − q_tail
-                z0 = qb[h, 0] - qb[a, 0]
-                z1 = qb[h, 1] - qb[a, 1]
-                z2 = qb[h, 2] - qb[a, 2] if d == 3 else 0.0
-                if code == 0:
-                    err[m, 0] = z0 - ctarget[m, 0]
-                    err[m, 1] = z1 - ctarget[m, 1]
-                    if d == 3:
-                        err[m, 2] = z2 - ctarget[m, 2]
-                elif code == 1:
-                    err[m, 0] = _sq(z0, z1, z2, d) - ctarget[m, 0]
-                else:
-                    r = max(np.sqrt(_sq(z0, z1, z2, d)), TINY)
-                    err[m, 0] = z0 / r - ctarget[m, 0]
-                    err[m, 1] = z1 / r - ctarget[m, 1]
-                    if d == 3:
-                        err[m, 2] = z2 / r - ctarget[m, 2]
-            elif code == 3:  # angle at a between h (= b) and c, 2-D
-                u0, u1 = qb[h, 0] - qb[a, 0], qb[h, 1] - qb[a, 1]
-                w0, w1 = qb[c, 0] - qb[a, 0], qb[c, 1] - qb[a, 1]
-                ru = max(np.sqrt(u0 * u0 + u1 * u1), TINY)
-                rw = max(np.sqrt(w0 * w0 + w1 * w1), TINY)
-                err[m, 0] = ((u0 / ru) * (w0 / rw) + (u1 / ru) * (w1 / rw)) - ctarget[m, 0]
-            else:  # signed area of (a, h, c) = (i, j, k), 2-D
-                u0, u1 = qb[h, 0] - qb[a, 0], qb[h, 1] - qb[a, 1]
-                w0, w1 = qb[c, 0] - qb[a, 0], qb[c, 1] - qb[a, 1]
-                err[m, 0] = 0.5 * (u0 * w1 - u1 * w0) - ctarget[m, 0]
-            if vector:
-                mag = np.sqrt(_sq(err[m, 0], err[m, 1], err[m, 2], d))
-            else:
-                mag = abs(err[m, 0])
-            worst = mag if first else _max(worst, mag)
-            first = False
-        # energy w_g Σ |e|² over the group's (M_g[, d]) errors, flattened row-major
-        k = 0
-        width = d if vector else 1
-        for m in range(lo, lo + cnt):
-            for j in range(width):
-                sq[k] = err[m, j] * err[m, j]
-                k += 1
-        part = gweight[g] * _pairwise(sq, 0, k)
-        energy = part if g == 0 else energy + part
-    infos[0, b] = 0.5 * _pairwise(kin, 0, n) + energy
-    infos[1, b] = worst
-    infos[2, b] = np.sqrt(vmax)
-    # smallest squared distance between constraint partners, then between any two agents
-    best_c = np.inf
-    for p in range(meta[_NPAIRS]):
-        i, j = pairs[p, 0], pairs[p, 1]
-        s = _sq(qb[j, 0] - qb[i, 0], qb[j, 1] - qb[i, 1], qb[j, 2] - qb[i, 2] if d == 3 else 0.0, d)
-        best_c = s if p == 0 else _min(best_c, s)
-    best = best_c
-    if n <= ALL_PAIRS_MAX:
-        for i in range(n):
-            for j in range(i + 1, n):
-                s = _sq(
-                    qb[j, 0] - qb[i, 0],
-                    qb[j, 1] - qb[i, 1],
-                    qb[j, 2] - qb[i, 2] if d == 3 else 0.0,
-                    d,
-                )
-                best = _min(best, s)
-    else:  # sweep along x: a pair whose x-gap² reaches the best so far cannot beat it
-        order = np.argsort(qb[:, 0])
-        for ii in range(n):
-            i = order[ii]
-            for jj in range(ii + 1, n):
-                j = order[jj]
-                gap = qb[j, 0] - qb[i, 0]
-                if not gap * gap < best:
-                    break
-                s = _sq(gap, qb[j, 1] - qb[i, 1], qb[j, 2] - qb[i, 2] if d == 3 else 0.0, d)
-                best = _min(best, s)
-    infos[3, b] = np.sqrt(best)
-    infos[4, b] = np.sqrt(best_c)
-    if not want_obs:
-        return
-    # the observation's stacked error rows (R + 1, d): edge errors, incidence slot errors, 0
-    n_rows = rows.shape[0]
     rv = np.zeros((n_rows + 1, 3))
-    for r in range(n_rows):
-        if rows[r, 0] == 0:
-            m = rows[r, 1]
-            rv[r, 0], rv[r, 1], rv[r, 2] = err[m, 0], err[m, 1], err[m, 2]
+    src = src0.copy()  # [0 | template | q | q̇ | ξ | error fields], see Plan.build
+    row = plus.shape[0]
+    at_q = 1 + row
+    at_v, at_x, at_e = at_q + n * d, at_q + 2 * n * d, at_q + 3 * n * d
+    flat = obs.reshape(obs.shape[0], row)
+    for b in range(lo, hi):
+        # ξ_i = q̇_i − v*, |ξ_i|², ½ Σ_i m_i |ξ_i|²
+        vmax = -np.inf
+        for i in range(n):
+            x0 = qdot[b, i, 0] - vstar[b, 0]
+            x1 = qdot[b, i, 1] - vstar[b, 1]
+            x2 = qdot[b, i, 2] - vstar[b, 2] if d == 3 else 0.0
+            xi[i, 0], xi[i, 1], xi[i, 2] = x0, x1, x2
+            s = _sq(x0, x1, x2, d)
+            kin[i] = masses[b, i] * s
+            vmax = s if i == 0 else _max(vmax, s)
+        # errors e of every constraint (scalar ones in column 0) and the squares of the energy
+        energy = 0.0
+        worst = -np.inf
+        first = True
+        for g in range(groups.shape[0]):
+            code, first_m, cnt = groups[g, 0], groups[g, 1], groups[g, 2]
+            vector = code == 0 or code == 2
+            for m in range(first_m, first_m + cnt):
+                a, h, c = cons[m, 1], cons[m, 2], cons[m, 3]
+                if code <= 2:  # edge z = q_head − q_tail
+                    z0 = q[b, h, 0] - q[b, a, 0]
+                    z1 = q[b, h, 1] - q[b, a, 1]
+                    z2 = q[b, h, 2] - q[b, a, 2] if d == 3 else 0.0
+                    if code == 0:
+                        err[m, 0] = z0 - ctarget[m, 0]
+                        err[m, 1] = z1 - ctarget[m, 1]
+                        if d == 3:
+                            err[m, 2] = z2 - ctarget[m, 2]
+                    elif code == 1:
+                        err[m, 0] = _sq(z0, z1, z2, d) - ctarget[m, 0]
+                    else:
+                        r = max(np.sqrt(_sq(z0, z1, z2, d)), TINY)
+                        err[m, 0] = z0 / r - ctarget[m, 0]
+                        err[m, 1] = z1 / r - ctarget[m, 1]
+                        if d == 3:
+                            err[m, 2] = z2 / r - ctarget[m, 2]
+                elif code == 3:  # angle at a between h (= b) and c, 2-D
+                    u0, u1 = q[b, h, 0] - q[b, a, 0], q[b, h, 1] - q[b, a, 1]
+                    w0, w1 = q[b, c, 0] - q[b, a, 0], q[b, c, 1] - q[b, a, 1]
+                    ru = max(np.sqrt(u0 * u0 + u1 * u1), TINY)
+                    rw = max(np.sqrt(w0 * w0 + w1 * w1), TINY)
+                    err[m, 0] = ((u0 / ru) * (w0 / rw) + (u1 / ru) * (w1 / rw)) - ctarget[m, 0]
+                else:  # signed area of (a, h, c) = (i, j, k), 2-D
+                    u0, u1 = q[b, h, 0] - q[b, a, 0], q[b, h, 1] - q[b, a, 1]
+                    w0, w1 = q[b, c, 0] - q[b, a, 0], q[b, c, 1] - q[b, a, 1]
+                    err[m, 0] = 0.5 * (u0 * w1 - u1 * w0) - ctarget[m, 0]
+                if vector:
+                    mag = np.sqrt(_sq(err[m, 0], err[m, 1], err[m, 2], d))
+                else:
+                    mag = abs(err[m, 0])
+                worst = mag if first else _max(worst, mag)
+                first = False
+            # energy w_g Σ |e|² over the group's (M_g[, d]) errors, flattened row-major
+            k = 0
+            width = d if vector else 1
+            for m in range(first_m, first_m + cnt):
+                for j in range(width):
+                    sq[k] = err[m, j] * err[m, j]
+                    k += 1
+            part = gweight[g] * _pairwise(sq, 0, k)
+            energy = part if g == 0 else energy + part
+        infos[0, b] = 0.5 * _pairwise(kin, 0, n) + energy
+        infos[1, b] = worst
+        infos[2, b] = np.sqrt(vmax)
+        # smallest squared distance between constraint partners, then between any two agents
+        best_c = np.inf
+        for p in range(meta[_NPAIRS]):
+            i, j = pairs[p, 0], pairs[p, 1]
+            s = _sq(
+                q[b, j, 0] - q[b, i, 0],
+                q[b, j, 1] - q[b, i, 1],
+                q[b, j, 2] - q[b, i, 2] if d == 3 else 0.0,
+                d,
+            )
+            best_c = s if p == 0 else _min(best_c, s)
+        best = best_c
+        if n <= ALL_PAIRS_MAX:
+            for i in range(n):
+                for j in range(i + 1, n):
+                    s = _sq(
+                        q[b, j, 0] - q[b, i, 0],
+                        q[b, j, 1] - q[b, i, 1],
+                        q[b, j, 2] - q[b, i, 2] if d == 3 else 0.0,
+                        d,
+                    )
+                    best = _min(best, s)
+        else:  # sweep along x: a pair whose x-gap² reaches the best so far cannot beat it
+            order = np.argsort(q[b, :, 0])
+            for ii in range(n):
+                i = order[ii]
+                for jj in range(ii + 1, n):
+                    j = order[jj]
+                    gap = q[b, j, 0] - q[b, i, 0]
+                    if not gap * gap < best:
+                        break
+                    s = _sq(
+                        gap, q[b, j, 1] - q[b, i, 1], q[b, j, 2] - q[b, i, 2] if d == 3 else 0.0, d
+                    )
+                    best = _min(best, s)
+        infos[3, b] = np.sqrt(best)
+        infos[4, b] = np.sqrt(best_c)
+        if not want_obs:
             continue
-        a, o1, o2 = rows[r, 2], rows[r, 3], rows[r, 4]
-        r10, r11 = qb[o1, 0] - qb[a, 0], qb[o1, 1] - qb[a, 1]
-        r20, r21 = qb[o2, 0] - qb[a, 0], qb[o2, 1] - qb[a, 1]
-        if rows[r, 1] == 3:  # angle from a member: cos ∠(va, vb) − cos θ*
-            if rvertex[r]:
-                a0, a1, b0, b1 = r10, r11, r20, r21
-            else:
-                a0, a1, b0, b1 = -r10, -r11, r20 - r10, r21 - r11
-            na = max(np.sqrt(_sq_seq(a0, a1, 0.0, 2)), TINY)
-            nb = max(np.sqrt(_sq_seq(b0, b1, 0.0, 2)), TINY)
-            rv[r, 0] = ((a0 / na) * (b0 / nb) + (a1 / na) * (b1 / nb)) - rtarget[r]
-        else:  # signed area: ½ r1 × r2 − A*
-            rv[r, 0] = 0.5 * (r10 * r21 - r11 * r20) - rtarget[r]
-    size, k_deg, slot = meta[_SIZE], meta[_K], meta[_SLOT]
-    off_e, off_1, off_2 = meta[_OFF_ERR], meta[_OFF_R1], meta[_OFF_R2]
-    has_o2, scalar = meta[_HAS_O2] != 0, meta[_SCALAR] != 0
-    ob = obs[b]
-    ok = True
-    for i in range(n):
-        for c in range(size):
-            ob[i, c] = template[i, c]
-        for c in range(d):
-            ob[i, c] = xi[i, c]
-        for s in range(k_deg):
-            p = i * k_deg + s
-            base = d + s * slot
-            o1 = slots[p, 0]
+        # the observation's stacked error rows (R + 1, d): edge errors, incidence slot errors, 0
+        for r in range(n_rows):
+            if rows[r, 0] == 0:
+                m = rows[r, 1]
+                rv[r, 0], rv[r, 1], rv[r, 2] = err[m, 0], err[m, 1], err[m, 2]
+                continue
+            a, o1, o2 = rows[r, 2], rows[r, 3], rows[r, 4]
+            r10, r11 = q[b, o1, 0] - q[b, a, 0], q[b, o1, 1] - q[b, a, 1]
+            r20, r21 = q[b, o2, 0] - q[b, a, 0], q[b, o2, 1] - q[b, a, 1]
+            if rows[r, 1] == 3:  # angle from a member: cos ∠(va, vb) − cos θ*
+                if rvertex[r]:
+                    a0, a1, b0, b1 = r10, r11, r20, r21
+                else:
+                    a0, a1, b0, b1 = -r10, -r11, r20 - r10, r21 - r11
+                na = max(np.sqrt(_sq_seq(a0, a1, 0.0, 2)), TINY)
+                nb = max(np.sqrt(_sq_seq(b0, b1, 0.0, 2)), TINY)
+                rv[r, 0] = ((a0 / na) * (b0 / nb) + (a1 / na) * (b1 / nb)) - rtarget[r]
+            else:  # signed area: ½ r1 × r2 − A*
+                rv[r, 0] = 0.5 * (r10 * r21 - r11 * r20) - rtarget[r]
+        # the source vector of this copy: q, q̇, ξ and every slot's signed error field, beside
+        # the template (filled once); then every observation entry is src[plus] − src[minus]
+        for i in range(n):
             for c in range(d):
-                ob[i, base + off_1 + c] = qb[o1, c] - qb[i, c]
-                ob[i, base + off_1 + d + c] = vb[o1, c] - vb[i, c]
-            if has_o2:
-                o2 = slots[p, 1]
-                for c in range(d):
-                    ob[i, base + off_2 + c] = qb[o2, c] - qb[i, c]
-                    ob[i, base + off_2 + d + c] = vb[o2, c] - vb[i, c]
+                src[at_q + i * d + c] = q[b, i, c]
+                src[at_v + i * d + c] = qdot[b, i, c]
+                src[at_x + i * d + c] = xi[i, c]
+        for p in range(n * k_deg):
             r = slots[p, 2]
-            if scalar:
-                ob[i, base + off_e] = rv[r, 0]
-            else:
-                for c in range(d):
-                    ob[i, base + off_e + c] = rv[r, c] * sign[p]
-        for c in range(size):
-            x = ob[i, c]
-            if not (x - x == 0.0):  # NaN or ±inf
-                ok = False
-    finite[b] = ok
+            for c in range(d):
+                src[at_e + p * d + c] = rv[r, c] * sign[p]
+        # one tight loop over the row; bad: some entry is NaN or ±inf (x − x ≠ 0; an OR, not a
+        # sum, which would chain every entry on the adder's latency)
+        bad = False
+        for k in range(row):
+            v = obs.dtype.type(src[plus[k]] - src[minus[k]])
+            flat[b, k] = v
+            bad |= v - v != 0.0
+        finite[b] = not bad
 
 
 @njit(cache=True)
@@ -463,40 +511,45 @@ def _measure_serial(
     rtarget,
     slots,
     sign,
-    template,
+    src0,
+    plus,
+    minus,
     obs,
     infos,
     finite,
     want_obs,
 ):
-    for b in range(q.shape[0]):
-        _copy(
-            b,
-            q,
-            qdot,
-            masses,
-            vstar,
-            meta,
-            cons,
-            ctarget,
-            groups,
-            gweight,
-            pairs,
-            rows,
-            rvertex,
-            rtarget,
-            slots,
-            sign,
-            template,
-            obs,
-            infos,
-            finite,
-            want_obs,
-        )
+    _copies(
+        0,
+        q.shape[0],
+        q,
+        qdot,
+        masses,
+        vstar,
+        meta,
+        cons,
+        ctarget,
+        groups,
+        gweight,
+        pairs,
+        rows,
+        rvertex,
+        rtarget,
+        slots,
+        sign,
+        src0,
+        plus,
+        minus,
+        obs,
+        infos,
+        finite,
+        want_obs,
+    )
 
 
 @njit(cache=True, parallel=True)
 def _measure_parallel(
+    chunks,
     q,
     qdot,
     masses,
@@ -512,15 +565,20 @@ def _measure_parallel(
     rtarget,
     slots,
     sign,
-    template,
+    src0,
+    plus,
+    minus,
     obs,
     infos,
     finite,
     want_obs,
 ):
-    for b in prange(q.shape[0]):
-        _copy(
-            b,
+    """:func:`_measure_serial` over ``chunks`` contiguous slices of the copies in parallel."""
+    bsz = q.shape[0]
+    for c in prange(chunks):
+        _copies(
+            c * bsz // chunks,
+            (c + 1) * bsz // chunks,
             q,
             qdot,
             masses,
@@ -536,7 +594,9 @@ def _measure_parallel(
             rtarget,
             slots,
             sign,
-            template,
+            src0,
+            plus,
+            minus,
             obs,
             infos,
             finite,
@@ -560,13 +620,8 @@ def measure(
     if obs_dtype is None:
         obs = np.empty((0, n, int(plan.meta[_SIZE])), np.float32)
         finite = np.empty(0, np.bool_)
-        template = plan.templates[np.dtype(np.float32)]
     else:
-        dt = np.dtype(obs_dtype)
-        template = plan.templates.get(dt)
-        if template is None:
-            template = plan.templates[np.dtype(np.float64)].astype(dt)
-        obs = np.empty((bsz, n, int(plan.meta[_SIZE])), dt)
+        obs = np.empty((bsz, n, int(plan.meta[_SIZE])), obs_dtype)
         finite = np.empty(bsz, np.bool_)
     args = (
         q,
@@ -584,7 +639,9 @@ def measure(
         plan.rtarget,
         plan.slots,
         plan.sign,
-        template,
+        plan.src0,
+        plan.plus,
+        plan.minus,
         obs,
         infos,
         finite,
@@ -592,7 +649,7 @@ def measure(
     )
     if bsz >= PARALLEL_MIN_COPIES and threads > 1:
         numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
-        _measure_parallel(*args)
+        _measure_parallel(threads * CHUNKS_PER_THREAD, *args)
     else:
         _measure_serial(*args)
     if obs_dtype is None:
