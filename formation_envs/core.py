@@ -424,9 +424,10 @@ class FormationSim:
         self.formation = formation
         self.threads = default_threads() if threads is None else check_threads(threads)
         self.backend = resolve_backend(backend, formation)
-        self._masses = np.asarray(masses, dtype=float)
-        self._friction = np.asarray(friction, dtype=float)
-        self._target_velocity = np.asarray(target_velocity, dtype=float)
+        # C-contiguous float64 (the numba kernel reads them as they are)
+        self._masses = np.ascontiguousarray(masses, dtype=float)
+        self._friction = np.ascontiguousarray(friction, dtype=float)
+        self._target_velocity = np.ascontiguousarray(target_velocity, dtype=float)
         self.dt = float(dt)
         self.obs_builder = ObservationBuilder(formation)
         bsz, n, d = self._masses.shape[0], formation.n_agents, formation.dim
@@ -434,6 +435,8 @@ class FormationSim:
         self._qdot = np.zeros((bsz, n, d))
         self._memo: _Measured | None = None
         self._zoh: ZOHCoefficients | None = None
+        self._zoh_tables: tuple[Array, ...] | None = None  # the numba ZOH kernel's (B, N)
+        self._step_finite: bool | None = None  # the numba step's finiteness, until a write
         pairs = formation.sensing_pairs
         self._pairs = (pairs[:, 0], pairs[:, 1])
         # small N: min_distance = min(constraint pairs, the other pairs), both gathered
@@ -474,8 +477,8 @@ class FormationSim:
 
     @q.setter
     def q(self, value: Array) -> None:
-        self._memo = None
-        self._q = np.array(value, dtype=float)
+        self._memo = self._step_finite = None
+        self._q = np.array(value, dtype=float, order="C")
 
     @property
     def qdot(self) -> Array:
@@ -484,8 +487,8 @@ class FormationSim:
 
     @qdot.setter
     def qdot(self, value: Array) -> None:
-        self._memo = None
-        self._qdot = np.array(value, dtype=float)
+        self._memo = self._step_finite = None
+        self._qdot = np.array(value, dtype=float, order="C")
 
     @property
     def masses(self) -> Array:
@@ -494,8 +497,8 @@ class FormationSim:
 
     @masses.setter
     def masses(self, value: Array) -> None:
-        self._memo = self._zoh = None
-        self._masses = np.array(value, dtype=float)
+        self._memo = self._zoh = self._step_finite = None
+        self._masses = np.array(value, dtype=float, order="C")
 
     @property
     def friction(self) -> Array:
@@ -504,8 +507,8 @@ class FormationSim:
 
     @friction.setter
     def friction(self, value: Array) -> None:
-        self._memo = self._zoh = None
-        self._friction = np.array(value, dtype=float)
+        self._memo = self._zoh = self._step_finite = None
+        self._friction = np.array(value, dtype=float, order="C")
 
     @property
     def target_velocity(self) -> Array:
@@ -514,8 +517,8 @@ class FormationSim:
 
     @target_velocity.setter
     def target_velocity(self, value: Array) -> None:
-        self._memo = None
-        self._target_velocity = np.array(value, dtype=float)
+        self._memo = self._step_finite = None
+        self._target_velocity = np.array(value, dtype=float, order="C")
 
     @property
     def num_envs(self) -> int:
@@ -523,7 +526,7 @@ class FormationSim:
 
     def set_state(self, q: Array, qdot: Array, index: Array | slice | int = slice(None)) -> None:
         """Write q and q̇ of copies ``index`` (drops the step cache)."""
-        self._memo = None
+        self._memo = self._step_finite = None
         self._q[index] = q
         self._qdot[index] = qdot
 
@@ -534,18 +537,33 @@ class FormationSim:
         friction: Array | None = None,
     ) -> None:
         """Write the plant's m_i and/or D^r_i of copies ``index`` (drops the cached ZOH step)."""
-        self._memo = self._zoh = None
+        self._memo = self._zoh = self._step_finite = None
         if masses is not None:
             self._masses[index] = masses
         if friction is not None:
             self._friction[index] = friction
 
     def step(self, force: Array) -> None:
-        """Hold ``force`` (B, N, d) for one control period."""
+        """Hold ``force`` (B, N, d) for one control period (numba backend: its ZOH kernel,
+        the same numbers, which also tells :meth:`all_finite`)."""
         if self._zoh is None:
             self._zoh = ZOHCoefficients.from_params(self._masses, self._friction, self.dt)
+            self._zoh_tables = None
         self._memo = None
-        self._q, self._qdot = zoh_apply(self._q, self._qdot, force, self._zoh)
+        if self._kernel is None:
+            self._q, self._qdot = zoh_apply(self._q, self._qdot, force, self._zoh)
+            return
+        if self._zoh_tables is None:  # (B, N) each: e^{−a dt}, φ₁, φ₂, m (1 when masses is None)
+            z, shape = self._zoh, self._masses.shape
+            parts = (z.decay, z.phi1, z.phi2, 1.0 if z.masses is None else z.masses)
+            self._zoh_tables = tuple(
+                np.ascontiguousarray(np.broadcast_to(np.reshape(x, np.shape(x)[:2]), shape))
+                for x in parts
+            )
+        q, qdot = np.empty_like(self._q), np.empty_like(self._qdot)
+        force = np.ascontiguousarray(force, dtype=float)
+        finite = self._kernels.zoh_step(self._q, self._qdot, force, *self._zoh_tables, q, qdot)
+        self._q, self._qdot, self._step_finite = q, qdot, finite
 
     @property
     def _m(self) -> _Measured:
@@ -604,21 +622,21 @@ class FormationSim:
         """:meth:`measure` by the numba kernel (the same numbers)."""
         if m.info_values is not None and obs_dtype is None:
             return
-        c = np.ascontiguousarray
         infos, obs, finite = self._kernels.measure(
-            self._kernel,
-            c(self._q),
-            c(self._qdot),
-            c(self._masses),
-            c(self._target_velocity),
-            obs_dtype,
+            self._kernel, self._q, self._qdot, self._masses, self._target_velocity, obs_dtype,
             self.threads,
-        )
+        )  # fmt: skip
         if m.info_values is None:
-            m.__dict__["hamiltonian"] = infos[0]
-            m.__dict__["formation_error"] = infos[1]
-            m.__dict__["distances"] = (infos[2], infos[3], infos[4])
-            m.info_values = dict(zip(MEASURED_KEYS, infos, strict=True))
+            h, f, v, d, c = infos
+            memo = m.__dict__
+            memo["hamiltonian"], memo["formation_error"], memo["distances"] = h, f, (v, d, c)
+            m.info_values = {
+                "hamiltonian": h,
+                "formation_error": f,
+                "velocity_error": v,
+                "min_distance": d,
+                "min_constraint_distance": c,
+            }
         if obs is not None:
             m.obs = m.obs_built = obs
             m.obs_finite = bool(_all(finite))
@@ -661,7 +679,9 @@ class FormationSim:
         return self._measured().distances[2]
 
     def all_finite(self) -> bool:
-        """Whether q and q̇ of every copy are finite (one pass each)."""
+        """Whether q and q̇ of every copy are finite (one pass each; free after a numba step)."""
+        if self._step_finite is not None:
+            return self._step_finite
         return bool(_all(np.isfinite(self._q)) and _all(np.isfinite(self._qdot)))
 
     def is_finite(self) -> Array:

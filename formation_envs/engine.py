@@ -333,11 +333,16 @@ class Engine:
             sim.set_state(q_prev[~finite], qdot_prev[~finite], ~finite)
         if pert is not None:
             pert.advance(sim, self.rngs)
-        with np.errstate(over="ignore"):  # a finite float64 state can overflow float32
-            if pert is None:  # the fused pass: infos and observations of the new state at once
-                sim.measure(np.float32)
+        if pert is None and sim.backend == "numba":  # compiled: no numpy warnings to silence
+            sim.measure(np.float32)
             infos = self.infos(effort)
-            obs = self.observations()  # with conditions: delayed, noisy, failure-masked
+            obs = sim.observations(np.float32)
+        else:
+            with np.errstate(over="ignore"):  # a finite float64 state can overflow float32
+                if pert is None:  # the fused pass: infos and observations of the new state
+                    sim.measure(np.float32)
+                infos = self.infos(effort)
+                obs = self.observations()  # with conditions: delayed, noisy, failure-masked
         hamiltonian = infos["hamiltonian"]
         cost = hamiltonian + cfg.effort_weight * effort  # c_k, the per-step cost
         if all_finite and _all(np.isfinite(cost)) and self._obs_finite(obs):

@@ -20,6 +20,7 @@ cached on disk (``cache=True``), so only the first process pays the compile time
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numba
 import numpy as np
@@ -57,7 +58,7 @@ def unsupported(formation: Formation) -> list[str]:
     return [k for k in formation.groups if k not in KIND_CODES]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Plan:
     """The tables of one formation the kernels read (built once per simulator).
 
@@ -87,6 +88,25 @@ class Plan:
     src0: Array
     plus: Array
     minus: Array
+
+    @property
+    def size(self) -> int:
+        """Entries of one agent's observation."""
+        return int(self.meta[_SIZE])
+
+    @cached_property
+    def tables(self) -> tuple[Array, ...]:
+        """The kernels' plan arguments, in their order."""
+        return (
+            self.meta, self.cons, self.ctarget, self.groups, self.gweight, self.pairs,
+            self.rows, self.rvertex, self.rtarget, self.slots, self.sign, self.src0,
+            self.plus, self.minus,
+        )  # fmt: skip
+
+    @cached_property
+    def no_obs(self) -> tuple[Array, Array]:
+        """Empty observation and finiteness arrays for a pass without observations."""
+        return np.empty((0, 0, self.size), np.float32), np.empty(0, np.bool_)
 
     @classmethod
     def build(cls, formation: Formation, builder: ObservationBuilder) -> Plan:
@@ -204,6 +224,26 @@ def _gather_tables(formation: Formation, builder: ObservationBuilder) -> tuple[A
 
 
 # ------------------------------------------------------------------------------ kernels
+@njit(cache=True)
+def zoh_step(q, qdot, force, decay, phi1, phi2, mass, q_out, qdot_out) -> bool:
+    """The exact ZOH step of :func:`~formation_envs.dynamics.zoh_apply`, the same arithmetic:
+    a = u/m, q⁺ = (φ₁ q̇ + q) + φ₂ a, q̇⁺ = φ₁ a + e^{−a dt} q̇, coefficients (B, N); returns
+    whether every entry of q⁺ and q̇⁺ is finite."""
+    bad = False
+    for b in range(q.shape[0]):
+        for i in range(q.shape[1]):
+            p1, p2, dc, m = phi1[b, i], phi2[b, i], decay[b, i], mass[b, i]
+            for c in range(q.shape[2]):
+                a = force[b, i, c] / m
+                v = qdot[b, i, c]
+                x = (p1 * v + q[b, i, c]) + p2 * a
+                w = p1 * a + dc * v
+                q_out[b, i, c] = x
+                qdot_out[b, i, c] = w
+                bad |= (x - x != 0.0) | (w - w != 0.0)
+    return not bad
+
+
 @njit(cache=True, inline="always")
 def _block(a: Array, lo: int, n: int) -> float:
     """Σ a[lo:lo+n] for n ≤ 128 in numpy's order: left to right below 8 numbers, else 8
@@ -610,48 +650,25 @@ def measure(
     qdot: Array,
     masses: Array,
     target_velocity: Array,
-    obs_dtype: np.dtype | None,
+    obs_dtype: np.dtype | type | None,
     threads: int,
 ) -> tuple[Array, Array | None, Array | None]:
-    """The fused pass of B copies: ``infos`` (5, B) in :data:`MEASURED_KEYS` order and, unless
-    ``obs_dtype`` is None, the observations (B, N, size) and per-copy finiteness (B,)."""
-    bsz, n = q.shape[:2]
+    """The fused pass of B copies (C-contiguous float64 arrays): ``infos`` (5, B) in
+    :data:`~formation_envs.core.MEASURED_KEYS` order and, unless ``obs_dtype`` is None, the
+    observations (B, N, size) and per-copy finiteness (B,)."""
+    bsz, n = q.shape[0], q.shape[1]
     infos = np.empty((5, bsz))
     if obs_dtype is None:
-        obs = np.empty((0, n, int(plan.meta[_SIZE])), np.float32)
-        finite = np.empty(0, np.bool_)
+        obs, finite = plan.no_obs
     else:
-        obs = np.empty((bsz, n, int(plan.meta[_SIZE])), obs_dtype)
+        obs = np.empty((bsz, n, plan.size), obs_dtype)
         finite = np.empty(bsz, np.bool_)
-    args = (
-        q,
-        qdot,
-        masses,
-        target_velocity,
-        plan.meta,
-        plan.cons,
-        plan.ctarget,
-        plan.groups,
-        plan.gweight,
-        plan.pairs,
-        plan.rows,
-        plan.rvertex,
-        plan.rtarget,
-        plan.slots,
-        plan.sign,
-        plan.src0,
-        plan.plus,
-        plan.minus,
-        obs,
-        infos,
-        finite,
-        obs_dtype is not None,
-    )
+    args = (q, qdot, masses, target_velocity, *plan.tables, obs, infos, finite)
     if bsz >= PARALLEL_MIN_COPIES and threads > 1:
         numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
-        _measure_parallel(threads * CHUNKS_PER_THREAD, *args)
+        _measure_parallel(threads * CHUNKS_PER_THREAD, *args, obs_dtype is not None)
     else:
-        _measure_serial(*args)
+        _measure_serial(*args, obs_dtype is not None)
     if obs_dtype is None:
         return infos, None, None
     return infos, obs, finite
