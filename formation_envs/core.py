@@ -469,6 +469,18 @@ class FormationSim:
             self._kernels = kernels_numba
             self._kernel = kernels_numba.Plan.build(formation, self.obs_builder)
 
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state.pop("_kernels", None)  # a module: re-imported on unpickling
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        if self._kernel is not None:
+            from formation_envs import kernels_numba
+
+            self._kernels = kernels_numba
+
     # -------------------------------------------------------------- state (read-only views)
     @property
     def q(self) -> Array:

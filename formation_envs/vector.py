@@ -106,6 +106,7 @@ class _BatchedTask:
         env_kwargs: dict[str, Any],
         render_modes: Sequence[str] = (),
         threads: int | None = None,
+        backend: str | None = None,
     ) -> None:
         mode = env_kwargs.pop("render_mode", None)
         if mode is not None and mode not in render_modes:
@@ -118,7 +119,7 @@ class _BatchedTask:
         self.task = task
         self.num_copies = _check_num_copies(num_copies)
         self.config: EnvConfig = make_config(task, **env_kwargs)
-        self.engine = Engine(self.config, self.num_copies, threads=threads)
+        self.engine = Engine(self.config, self.num_copies, threads=threads, backend=backend)
         self.layout: ObservationLayout = self.config.layout
         self.n_agents = self.config.n_agents
         self.possible_agents = [f"agent_{i}" for i in range(self.n_agents)]
@@ -228,6 +229,9 @@ class _SharedPolicyVecEnv(_BatchedTask):
         seed: copy c is seeded with ``seed + c`` at the first :meth:`reset`.
         threads: threads of the engine's fused pass for large batches (default: the cores
             available; ``$FORMATION_ENVS_THREADS``); results do not depend on it.
+        backend: the engine's fused pass, ``"numpy"``, ``"numba"`` or ``"auto"`` (default
+            ``$FORMATION_ENVS_BACKEND``, else ``"auto"``; :class:`~formation_envs.engine.Engine`);
+            results do not depend on it.
         **env_kwargs: the task's keyword arguments (as for ``<task>_v0.parallel_env``).
     """
 
@@ -239,10 +243,16 @@ class _SharedPolicyVecEnv(_BatchedTask):
         *,
         num_envs: int | None = None,
         threads: int | None = None,
+        backend: str | None = None,
         **env_kwargs: Any,
     ) -> None:
         self._setup(
-            task, _resolve_num_copies(num_copies, num_envs), env_kwargs, ("rgb_array",), threads
+            task,
+            _resolve_num_copies(num_copies, num_envs),
+            env_kwargs,
+            ("rgb_array",),
+            threads,
+            backend,
         )
         cfg, n = self.config, self.n_agents
         obs_space = spaces.Box(-np.inf, np.inf, (self.layout.size,), np.float32)
@@ -434,7 +444,9 @@ class FormationVectorEnv(_BatchedTask, VectorEnv):
         max_episode_steps: gymnasium's name of ``max_steps`` (``gym.make_vec`` passes the
         registered one unless you give it); threads: threads of the engine's fused pass for
         large batches (default: the cores available; ``$FORMATION_ENVS_THREADS``), results do
-        not depend on it; **env_kwargs: the task's arguments.
+        not depend on it; backend: ``"numpy"``, ``"numba"`` or ``"auto"`` (default
+        ``$FORMATION_ENVS_BACKEND``, else ``"auto"``; :class:`~formation_envs.engine.Engine`),
+        results do not depend on it; **env_kwargs: the task's arguments.
     """
 
     metadata: dict[str, Any] = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
@@ -448,6 +460,7 @@ class FormationVectorEnv(_BatchedTask, VectorEnv):
         max_episode_steps: int | None = None,
         *,
         threads: int | None = None,
+        backend: str | None = None,
         **env_kwargs: Any,
     ) -> None:
         try:
@@ -467,7 +480,7 @@ class FormationVectorEnv(_BatchedTask, VectorEnv):
                 )
             env_kwargs["max_steps"] = max_episode_steps
             env_kwargs.pop("max_cycles", None)
-        self._setup(task, num_envs, env_kwargs, threads=threads)
+        self._setup(task, num_envs, env_kwargs, threads=threads, backend=backend)
         self.num_envs = self.num_copies
         cfg, n = self.config, self.n_agents
         self.single_observation_space = spaces.Box(

@@ -47,6 +47,7 @@ def _state(config, bsz: int, rng: np.random.Generator) -> tuple[np.ndarray, np.n
 def threaded(monkeypatch) -> list[int]:
     """Every batch of ≥ 2 copies takes the threaded path; records the pool sizes used."""
     monkeypatch.setattr(core, "THREAD_MIN_COPIES", 2)
+    monkeypatch.setenv(core.BACKEND_ENV, "numpy")  # the numpy pass's threads (numba: its tests)
     used: list[int] = []
     pool = core._pool
 

@@ -20,6 +20,7 @@ def threaded(monkeypatch) -> list[int]:
     """Every engine built here takes the threaded path for ≥ 2 copies, with 3 threads (so
     slices are uneven); records the pool sizes used (the test fails if none was)."""
     monkeypatch.setattr(core, "THREAD_MIN_COPIES", 2)
+    monkeypatch.setenv(core.BACKEND_ENV, "numpy")  # the numpy pass's threads (numba: its tests)
     monkeypatch.setenv(core.THREADS_ENV, "3")
     used: list[int] = []
     pool = core._pool

@@ -179,6 +179,7 @@ def test_wrong_plant_is_named(monkeypatch):
         return q_next - c.phi2 * acc, qdot_next
 
     monkeypatch.setattr(formation_envs.core, "zoh_apply", euler_position)
+    monkeypatch.setenv(formation_envs.core.BACKEND_ENV, "numpy")  # the patched plant's backend
     report = check_formation_env(
         lambda: distance_v0.parallel_env(max_steps=SHORT), raise_on_failure=False
     )

@@ -1,0 +1,250 @@
+"""The numba backend gives the numpy reference's numbers bit for bit, on every task, preset
+and condition bundle, on one thread and on several; choosing a backend fails clearly."""
+
+from __future__ import annotations
+
+import os
+import pickle
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from formation_envs import TASKS, Bearing, Displacement, Distance, Formation, core
+from formation_envs.conditions import BENCHMARK_CONDITIONS
+from formation_envs.config import make_config
+from formation_envs.core import BACKEND_ENV, MEASURED_KEYS, FormationSim, resolve_backend
+from formation_envs.engine import Engine
+from formation_envs.errors import ConfigError
+from formation_envs.shapes import ring, triangulated
+from formation_envs.vector import FormationVectorEnv, SharedPolicyVecEnv
+
+PRESETS = [(t, p) for t in sorted(TASKS) for p in sorted(TASKS[t].presets)]
+
+
+def _numba():
+    return pytest.importorskip("numba", reason="the numba backend needs numba")
+
+
+@pytest.fixture
+def kernels(monkeypatch):
+    """formation_envs.kernels_numba (skips without numba), its parallel kernel from 2 copies."""
+    _numba()
+    from formation_envs import kernels_numba
+
+    monkeypatch.setattr(kernels_numba, "PARALLEL_MIN_COPIES", 2)
+    return kernels_numba
+
+
+def _run(engine: Engine, steps: int, seed: int) -> list[np.ndarray]:
+    """Seeded resets, random bounded forces, same-step autoresets; every output recorded."""
+    b, cfg = engine.num_envs, engine.config
+    for c in range(b):
+        engine.seed(seed + c, c)
+    out = [engine.reset().copy()]
+    rng = np.random.default_rng(seed)
+    for _ in range(steps):
+        force = rng.uniform(-0.5, 0.5, (b, cfg.n_agents, cfg.dim)) * min(cfg.max_force, 20.0)
+        res = engine.step(force)
+        out += [res.observations.copy(), res.rewards, res.terminated, res.truncated]
+        out += [res.infos[k] for k in sorted(res.infos)]
+        out += [engine.sim.q.copy(), engine.sim.qdot.copy()]
+        done = res.terminated | res.truncated
+        if done.any():
+            out.append(engine.reset(np.flatnonzero(done)).copy())
+    return out
+
+
+def _assert_same(a: list[np.ndarray], b: list[np.ndarray]) -> None:
+    assert len(a) == len(b)
+    for k, (x, y) in enumerate(zip(a, b, strict=True)):
+        assert x.dtype == y.dtype, k
+        np.testing.assert_array_equal(x, y, err_msg=f"output {k}")
+
+
+@pytest.mark.parametrize(("task", "preset"), PRESETS, ids=[f"{t}-{p}" for t, p in PRESETS])
+def test_every_preset_is_bit_identical(task, preset, kernels):
+    """Every task × preset, 5 copies over 2 threads (the parallel kernel) and 1: observations,
+    rewards, flags, infos and the state equal the numpy reference's, bit for bit, across
+    autoresets (max_steps = 6)."""
+    cfg = make_config(task, preset=preset, max_steps=6)
+    want = _run(Engine(cfg, 5, threads=1, backend="numpy"), 14, seed=3)
+    for threads in (1, 2):
+        got = _run(Engine(cfg, 5, threads=threads, backend="numba"), 14, seed=3)
+        _assert_same(want, got)
+
+
+@pytest.mark.parametrize("conditions", sorted(BENCHMARK_CONDITIONS))
+@pytest.mark.parametrize("task", sorted(TASKS))
+def test_every_condition_bundle_is_bit_identical(task, conditions, kernels):
+    """Every task under every benchmark condition bundle (noise, delay, failures, mismatch …:
+    the numba pass computes the infos there), 4 copies over 2 threads."""
+    cfg = make_config(task, max_steps=5, conditions=conditions)
+    want = _run(Engine(cfg, 4, threads=1, backend="numpy"), 12, seed=8)
+    got = _run(Engine(cfg, 4, threads=2, backend="numba"), 12, seed=8)
+    _assert_same(want, got)
+
+
+def _formations():
+    """Every task's default formation, large N (the sweep for the smallest distance, pairwise
+    sums beyond 128 terms) and a 3-D formation of every edge type."""
+    cases = [(t, make_config(t).formation) for t in sorted(TASKS)]
+    cases.append(("ring40", ring(40, "displacement")))
+    cases.append(("lattice150", triangulated(150)))
+    pos = np.random.default_rng(3).normal(size=(5, 3))
+    edges = [(0, 1), (1, 2), (2, 3), (3, 4), (4, 0), (0, 2), (1, 3)]
+    types = [Distance, Displacement, Bearing, Distance, Bearing, Displacement, Distance]
+    cases.append(
+        ("3d", Formation.from_shape(pos, [t(*e) for t, e in zip(types, edges, strict=True)]))
+    )
+    return cases
+
+
+@pytest.mark.parametrize(("name", "formation"), _formations(), ids=[c[0] for c in _formations()])
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_fused_pass_is_bit_identical(name, formation, dtype, kernels):
+    """37 copies in random states with heterogeneous plants: every info and observation of
+    the numba pass (1 and 3 threads) equals the numpy pass's; so does a pass without
+    observations and each quantity asked for on its own."""
+    bsz, n, d = 37, formation.n_agents, formation.dim
+    rng = np.random.default_rng(len(name))
+    q = np.asarray(formation.reference_positions) + 0.3 * rng.normal(size=(bsz, n, d))
+    qdot = rng.normal(size=(bsz, n, d))
+
+    def sim(backend: str, threads: int) -> FormationSim:
+        p = np.random.default_rng(1)
+        s = FormationSim(
+            formation,
+            p.uniform(0.5, 2.0, (bsz, n)),
+            p.uniform(0.0, 1.0, (bsz, n)),
+            p.normal(size=(bsz, d)),
+            0.05,
+            threads=threads,
+            backend=backend,
+        )
+        s.set_state(q, qdot)
+        return s
+
+    ref = sim("numpy", 1)
+    ref.measure(dtype)
+    want_infos, want_obs = ref.infos(), ref.observations(dtype)
+    for threads in (1, 3):
+        fast = sim("numba", threads)
+        assert fast.backend == "numba"
+        fast.measure(dtype)
+        infos, obs = fast.infos(), fast.observations(dtype)
+        assert obs.dtype == want_obs.dtype
+        np.testing.assert_array_equal(obs, want_obs)
+        for key in MEASURED_KEYS:
+            np.testing.assert_array_equal(infos[key], want_infos[key], err_msg=key)
+    alone = sim("numba", 1)  # no fused pass asked for: each quantity on its own
+    np.testing.assert_array_equal(alone.hamiltonian(), want_infos["hamiltonian"])
+    np.testing.assert_array_equal(alone.min_distance(), want_infos["min_distance"])
+    infos_only = sim("numba", 1)
+    for key, value in infos_only.infos().items():
+        np.testing.assert_array_equal(value, want_infos[key], err_msg=key)
+
+
+def test_broken_copies_are_handled_alike(kernels):
+    """A colliding copy, one whose float64 state overflows float32 observations and one whose
+    step overflows to inf: the same terminations, frozen states and observations."""
+    cfg = make_config("distance", max_steps=10**6)
+    results = []
+    for backend, threads in (("numpy", 1), ("numba", 1), ("numba", 2)):
+        eng = Engine(cfg, 9, threads=threads, backend=backend)
+        for c in range(9):
+            eng.seed(c, c)
+        eng.reset()
+        q, qdot = eng.sim.q.copy(), eng.sim.qdot.copy()
+        q[3, 1] = q[3, 0] + [0.06, 0.0]  # agents 0 and 1 share a constraint: collide
+        qdot[3, 1] = qdot[3, 0] + [-0.3, 0.0]
+        qdot[7, 2, 0] = 1e39  # finite in float64, not in float32
+        qdot[5, 0, 1] = 1.7e308  # the step overflows to inf
+        eng.sim.set_state(q, qdot)
+        res = eng.step(np.zeros((9, cfg.n_agents, cfg.dim)))
+        results.append([res.observations, res.rewards, res.terminated, res.truncated])
+        results[-1] += [res.infos[k] for k in sorted(res.infos)] + [eng.sim.q, eng.sim.qdot]
+    assert results[0][2].tolist() == [i in (3, 5, 7) for i in range(9)]
+    _assert_same(results[0], results[1])
+    _assert_same(results[0], results[2])
+
+
+def test_vector_envs_take_the_backend(kernels):
+    """The vector envs pass ``backend=`` to their engine; rows equal across backends."""
+    for cls in (FormationVectorEnv, SharedPolicyVecEnv):
+        envs = [cls("distance", 3, seed=0, backend=b) for b in ("numpy", "numba")]
+        assert [e.engine.sim.backend for e in envs] == ["numpy", "numba"]
+        first = [e.reset() for e in envs]
+        np.testing.assert_array_equal(np.asarray(first[0][0]), np.asarray(first[1][0]))
+
+
+def test_numba_env_pickles(kernels):
+    """A numba-backed engine survives pickling (the kernel module is re-imported)."""
+    eng = Engine(make_config("distance"), 2, backend="numba")
+    eng.reset()
+    copy = pickle.loads(pickle.dumps(eng))
+    force = np.zeros((2, 4, 2))
+    np.testing.assert_array_equal(copy.step(force).observations, eng.step(force).observations)
+
+
+def test_auto_picks_numba_when_installed():
+    f = make_config("distance").formation
+    expected = "numba" if core.numba_available() else "numpy"
+    assert resolve_backend("auto", f) == expected
+    assert resolve_backend("numpy", f) == "numpy"
+
+
+def test_unknown_backend_is_named(monkeypatch):
+    f = make_config("distance").formation
+    with pytest.raises(ConfigError, match=r"backend must be one of .*'nunba'.*did you mean"):
+        resolve_backend("nunba", f)
+    with pytest.raises(ConfigError, match="backend must be one of"):
+        Engine(make_config("distance"), 2, backend=3)
+    monkeypatch.setenv(BACKEND_ENV, "fast")
+    with pytest.raises(ConfigError, match=f"{BACKEND_ENV} must be one of"):
+        FormationVectorEnv("distance", 2)
+
+
+def test_numba_requested_but_absent(monkeypatch):
+    """Without numba, "numba" fails naming the extra to install; "auto" falls back."""
+    monkeypatch.setattr(core, "numba_available", lambda: False)
+    f = make_config("distance").formation
+    with pytest.raises(ConfigError, match=r"needs numba.*formation-envs\[fast\]"):
+        resolve_backend("numba", f)
+    assert resolve_backend("auto", f) == "numpy"
+    assert Engine(make_config("distance"), 2).sim.backend == "numpy"
+
+
+def test_unsupported_constraint_type_is_named(monkeypatch):
+    """A constraint type without a kernel: "numba" names it, "auto" runs numpy."""
+    monkeypatch.setattr(core, "numba_available", lambda: True)
+    monkeypatch.setattr(core, "NUMBA_KINDS", frozenset({"displacement"}))
+    f = make_config("distance").formation
+    with pytest.raises(ConfigError, match=r"no kernel for the constraint types \['distance'\]"):
+        resolve_backend("numba", f)
+    assert resolve_backend("auto", f) == "numpy"
+
+
+def test_kernel_types_are_the_registered_ones(kernels):
+    """core's list of kernel types (kept there so choosing imports no numba) matches the
+    kernels' own table."""
+    assert set(kernels.KIND_CODES) == core.NUMBA_KINDS
+
+
+def test_numpy_backend_imports_no_numba():
+    """Importing formation_envs and running the numpy backend never imports numba."""
+    code = (
+        "import sys, numpy as np\n"
+        "import formation_envs\n"
+        "from formation_envs import distance_v0\n"
+        "from formation_envs.vector import FormationVectorEnv\n"
+        "assert 'numba' not in sys.modules, 'import'\n"
+        "env = FormationVectorEnv('distance', 2, backend='numpy')\n"
+        "env.reset(seed=0)\n"
+        "env.step(np.zeros((2, 8)))\n"
+        "assert 'numba' not in sys.modules, 'numpy backend'\n"
+    )
+    env = {**os.environ, BACKEND_ENV: "auto"}  # auto too: only the explicit numpy env runs
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert done.returncode == 0, done.stderr
