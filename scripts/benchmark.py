@@ -68,6 +68,8 @@ N_AGENTS = 4
 ROOT = Path(__file__).resolve().parents[1]
 #: ``--threads`` for this version's engines (None: their default).
 SETTINGS: dict[str, int | None] = {"threads": None}
+#: The backends this version has (``backend=`` of Engine; older versions: numpy only).
+HAS_BACKENDS = "backend" in Engine.__init__.__code__.co_varnames
 
 
 def _threads() -> dict[str, int]:
@@ -75,6 +77,18 @@ def _threads() -> dict[str, int]:
     if SETTINGS["threads"] is None or "threads" not in Engine.__init__.__code__.co_varnames:
         return {}
     return {"threads": SETTINGS["threads"]}
+
+
+def _backend(backend: str | None) -> dict[str, str]:
+    """``backend=`` for the engines (None: the version's default)."""
+    return {} if backend is None or not HAS_BACKENDS else {"backend": backend}
+
+
+def default_backend() -> str:
+    """The backend this version's engines run by default ("numpy" for older versions)."""
+    if not HAS_BACKENDS:
+        return "numpy"
+    return _engine(1).sim.backend
 
 
 # ------------------------------------------------------------------------------ timing
@@ -96,8 +110,14 @@ def rate(step: Callable[[], object], per_call: int, seconds: float, repeats: int
 
 
 # ------------------------------------------------------------------------------ ours
-def pettingzoo_single() -> tuple[Callable[[], object], int]:
-    env = distance_v0.parallel_env()
+def pettingzoo_single(backend: str | None = None) -> tuple[Callable[[], object], int]:
+    """The PettingZoo env; ``backend`` through ``$FORMATION_ENVS_BACKEND`` (its only switch)."""
+    if backend is not None:
+        os.environ["FORMATION_ENVS_BACKEND"] = backend
+    try:
+        env = distance_v0.parallel_env()
+    finally:
+        os.environ.pop("FORMATION_ENVS_BACKEND", None)
     env.reset(seed=0)
     rng = np.random.default_rng(0)
     actions = {a: rng.uniform(-1, 1, 2).astype(np.float32) for a in env.possible_agents}
@@ -110,24 +130,28 @@ def pettingzoo_single() -> tuple[Callable[[], object], int]:
     return step, N_AGENTS
 
 
-def gym_vector(num_envs: int, **kwargs) -> tuple[Callable[[], object], int]:
-    venv = FormationVectorEnv("distance", num_envs, seed=0, **{**_threads(), **kwargs})
+def gym_vector(
+    num_envs: int, backend: str | None = None, **kwargs
+) -> tuple[Callable[[], object], int]:
+    kwargs = {**_threads(), **_backend(backend), **kwargs}
+    venv = FormationVectorEnv("distance", num_envs, seed=0, **kwargs)
     venv.reset()
     rng = np.random.default_rng(0)
     act = rng.uniform(-1, 1, (num_envs, venv.single_action_space.shape[0]))
     return (lambda: venv.step(act)), num_envs * venv.n_agents
 
 
-def _engine(num_envs: int) -> Engine:
-    eng = Engine(make_config("distance", max_steps=10**9), num_envs, **_threads())
+def _engine(num_envs: int, backend: str | None = None) -> Engine:
+    cfg = make_config("distance", max_steps=10**9)
+    eng = Engine(cfg, num_envs, **_threads(), **_backend(backend))
     for c in range(num_envs):
         eng.seed(c, c)
     eng.reset()
     return eng
 
 
-def raw_engine(num_envs: int) -> tuple[Callable[[], object], int]:
-    eng = _engine(num_envs)
+def raw_engine(num_envs: int, backend: str | None = None) -> tuple[Callable[[], object], int]:
+    eng = _engine(num_envs, backend)
     force = np.random.default_rng(0).uniform(-1, 1, (num_envs, N_AGENTS, 2))
     return (lambda: eng.step(force)), num_envs * N_AGENTS
 
@@ -157,13 +181,13 @@ def sized(kind: str, n: int) -> tuple[Callable[[], object], int]:
 PLANT, FUSED, TOTAL = "plant (exact ZOH)", "infos + observations", "Engine.step total"
 
 
-def breakdown_parts(num_envs: int) -> dict[str, Callable[[], object]]:
+def breakdown_parts(num_envs: int, backend: str | None = None) -> dict[str, Callable[[], object]]:
     """One call per part of Engine.step (distance task), from a fresh state: the plant step,
     the info quantities with the observations, and the whole step. Versions without the fused
     pass (``sim.measure``) compute ``Engine.infos`` and then the observations (which reuse the
     infos' edge quantities, as inside their step); newer ones run the fused pass first, as
     their step does."""
-    eng = _engine(num_envs)
+    eng = _engine(num_envs, backend)
     sim = eng.sim
     force = np.zeros((num_envs, N_AGENTS, 2))
 
@@ -179,14 +203,24 @@ def breakdown_parts(num_envs: int) -> dict[str, Callable[[], object]]:
 def ours(batches: list[int], split_batches: list[int], seconds: float) -> dict[str, float]:
     """One timed run of every formation_envs row: agent-steps/s, or seconds per call for the
     breakdown (keys ``split:<num_envs>:<part>``)."""
-    out = {"single": rate(*pettingzoo_single(), seconds)}
+    out: dict[str, float | str] = {"backend": default_backend()}
+    out["single"] = rate(*pettingzoo_single(), seconds)
+    numpy_too = HAS_BACKENDS and out["backend"] != "numpy"  # the reference beside the default
+    if numpy_too:
+        out["single:numpy"] = rate(*pettingzoo_single("numpy"), seconds)
     for b in batches:
         out[f"vector:{b}"] = rate(*gym_vector(b), seconds)
         out[f"engine:{b}"] = rate(*raw_engine(b), seconds)
         out[f"sb3:{b}"] = rate(*sb3_vector(b), seconds)
+        if numpy_too:
+            out[f"vector:numpy:{b}"] = rate(*gym_vector(b, "numpy"), seconds)
+            out[f"engine:numpy:{b}"] = rate(*raw_engine(b, "numpy"), seconds)
     for b in split_batches:
         for name, fn in breakdown_parts(b).items():
             out[f"split:{b}:{name}"] = 1.0 / rate(fn, 1, seconds / 2)
+        if numpy_too:
+            for name, fn in breakdown_parts(b, "numpy").items():
+                out[f"split:numpy:{b}:{name}"] = 1.0 / rate(fn, 1, seconds / 2)
     return out
 
 
@@ -194,6 +228,9 @@ def best_of(rounds: list[dict[str, float | None]]) -> dict[str, float | None]:
     """Per row the best round: the highest rate, or the shortest time (``split:`` rows)."""
     out: dict[str, float | None] = {}
     for k in rounds[0]:
+        if isinstance(rounds[0][k], str):  # a label (the backend), the same every round
+            out[k] = rounds[0][k]
+            continue
         values = [r[k] for r in rounds if r.get(k) is not None]
         times = k.startswith(("split:", "wall:", "cpu:"))
         out[k] = None if not values else (min if times else max)(values)
@@ -346,18 +383,30 @@ def thread_rows(batches: list[int], seconds: float) -> dict[str, float]:
 
     out = {}
     crossover = core.THREAD_MIN_COPIES
-    for b in batches:
-        for label, kwargs in (("1", {"threads": 1}), ("default", {})):
-            core.THREAD_MIN_COPIES = 1 if label == "default" else crossover  # force the path
-            step, _ = gym_vector(b, **kwargs)
-            step()
-            calls, wall, cpu = 0, time.perf_counter(), time.process_time()
-            while calls < 3 or time.perf_counter() - wall < seconds:
+    backends = [("", "numpy")]  # (key prefix, backend)
+    if HAS_BACKENDS and default_backend() == "numba":
+        from formation_envs import kernels_numba
+
+        backends.append(("numba:", "numba"))
+        numba_crossover = kernels_numba.PARALLEL_MIN_COPIES
+    for prefix, backend in backends:
+        for b in batches:
+            for label, kwargs in (("1", {"threads": 1}), ("default", {})):
+                forced = 1 if label == "default" else None  # force the threaded path
+                core.THREAD_MIN_COPIES = forced or crossover
+                if backend == "numba":
+                    kernels_numba.PARALLEL_MIN_COPIES = forced or numba_crossover
+                step, _ = gym_vector(b, **_backend(backend), **kwargs)
                 step()
-                calls += 1
-            out[f"wall:{b}:{label}"] = (time.perf_counter() - wall) / calls
-            out[f"cpu:{b}:{label}"] = (time.process_time() - cpu) / calls
+                calls, wall, cpu = 0, time.perf_counter(), time.process_time()
+                while calls < 3 or time.perf_counter() - wall < seconds:
+                    step()
+                    calls += 1
+                out[f"wall:{prefix}{b}:{label}"] = (time.perf_counter() - wall) / calls
+                out[f"cpu:{prefix}{b}:{label}"] = (time.process_time() - cpu) / calls
     core.THREAD_MIN_COPIES = crossover
+    if len(backends) > 1:
+        kernels_numba.PARALLEL_MIN_COPIES = numba_crossover
     return out
 
 
@@ -502,7 +551,12 @@ def main(argv: list[str] | None = None) -> str:
         if peers and have("mpe2")
         else ("simple_spread", "simple_formation")
     )
-    single = [("formation_envs distance_v0 (PettingZoo)", now["single"])]
+    backend = now.get("backend", "numpy")
+    single = [(f"formation_envs distance_v0 (PettingZoo), {backend} backend", now["single"])]
+    if now.get("single:numpy") is not None:
+        single.insert(
+            0, ("formation_envs distance_v0 (PettingZoo), numpy backend", now["single:numpy"])
+        )
     if old is not None:
         single.insert(0, (f"formation_envs distance_v0 (PettingZoo), before{tag}", old["single"]))
     single += [
@@ -515,11 +569,14 @@ def main(argv: list[str] | None = None) -> str:
 
     # 2. batched
     rows2 = []
+    numpy_rows = f"vector:numpy:{args.batches[0]}" in now
     for b in args.batches:
         vec, vm, fl = now[f"vector:{b}"], peer[f"vmas:{b}"], peer[f"floor:{b}"]
         row = [str(b)]
         if old is not None:
             row.append(fmt(old[f"vector:{b}"]))
+        if numpy_rows:
+            row += [fmt(now[f"vector:numpy:{b}"]), fmt(now[f"engine:numpy:{b}"])]
         row += [fmt(vec), fmt(now[f"engine:{b}"]), fmt(now[f"sb3:{b}"]), fmt(vm)]
         row += [fmt(peer[f"vmas1:{b}"]), fmt(peer.get(f"torchrl:{b}")), fmt(fl)]
         if old is not None:
@@ -528,7 +585,10 @@ def main(argv: list[str] | None = None) -> str:
         row += [fx(ratio(fl, vec), "")]
         rows2.append(row)
     head2 = ["num_envs"] + (["FormationVectorEnv before"] if old is not None else [])
-    head2 += ["FormationVectorEnv", "Engine.step", "SharedPolicyVecEnv (SB3)"]
+    if numpy_rows:
+        head2 += ["FormationVectorEnv, numpy backend", "Engine.step, numpy backend"]
+    head2 += [f"FormationVectorEnv, {backend}", f"Engine.step, {backend}"]
+    head2 += [f"SharedPolicyVecEnv (SB3), {backend}"]
     head2 += ["VMAS simple_spread (CPU, default threads)", "VMAS, 1 thread"]
     head2 += ["TorchRLFormationEnv (native TorchRL)", "numpy floor"]
     head2 += ["before ÷ VMAS"] if old is not None else []
@@ -541,15 +601,20 @@ def main(argv: list[str] | None = None) -> str:
     if crossover:
         th = now
         rows_t = []
-        for b in crossover:
-            w1, wd = th[f"wall:{b}:1"], th[f"wall:{b}:default"]
-            c1, cd = th[f"cpu:{b}:1"], th[f"cpu:{b}:default"]
-            rows_t.append(
-                [str(b), f"{w1 * 1e6:.0f}", f"{wd * 1e6:.0f}", f"{w1 / wd:.2f}"]
-                + [f"{c1 * 1e6:.0f}", f"{cd * 1e6:.0f}", f"{cd / c1 - 1:+.0%}"]
-            )
+        kinds = [("", "numpy (thread pool)")]
+        if f"wall:numba:{crossover[0]}:1" in th:
+            kinds.append(("numba:", "numba (prange)"))
+        for prefix, label in kinds:
+            for b in crossover:
+                w1, wd = th[f"wall:{prefix}{b}:1"], th[f"wall:{prefix}{b}:default"]
+                c1, cd = th[f"cpu:{prefix}{b}:1"], th[f"cpu:{prefix}{b}:default"]
+                rows_t.append(
+                    [label, str(b), f"{w1 * 1e6:.0f}", f"{wd * 1e6:.0f}", f"{w1 / wd:.2f}"]
+                    + [f"{c1 * 1e6:.0f}", f"{cd * 1e6:.0f}", f"{cd / c1 - 1:+.0%}"]
+                )
         t_threads = table(
             [
+                "backend",
                 "num_envs",
                 "wall µs/step, 1 thread",
                 f"wall µs/step, {threads} threads (forced)",
@@ -584,20 +649,26 @@ def main(argv: list[str] | None = None) -> str:
         tail_fit = fits
 
     # 4. where the time goes
-    versions = ([("before", old)] if old is not None else []) + [("after", now)]
+    versions = [("before", old, "")] if old is not None else []
+    if numpy_rows:
+        versions.append(("after, numpy", now, "numpy:"))
+    versions.append((f"after, {backend}" if numpy_rows else "after", now, ""))
     head_b, cols = ["part"], []
-    for label, res in versions:
+    for label, res, key in versions:
         for b in splits:
-            head_b.append(f"{label}, num_envs = {b}" if old is not None else f"num_envs = {b}")
-            cols.append((res, b))
+            head_b.append(f"{label}, num_envs = {b}" if len(versions) > 1 else f"num_envs = {b}")
+            cols.append((res, b, key))
 
-    def part(res: dict, b: int, name: str) -> float:
+    def part(res: dict, b: int, name: str, key: str) -> float:
+        def split(what: str) -> float:
+            return res[f"split:{key}{b}:{what}"]
+
         if name == "rest":
-            got = res[f"split:{b}:{TOTAL}"] - res[f"split:{b}:{PLANT}"] - res[f"split:{b}:{FUSED}"]
-            return max(got, 0.0)
+            return max(split(TOTAL) - split(PLANT) - split(FUSED), 0.0)
         if name == "pettingzoo":
-            return max(N_AGENTS / res["single"] - res[f"split:{b}:{TOTAL}"], 0.0)
-        return res[f"split:{b}:{name}"]
+            single = res["single:numpy"] if key == "numpy:" else res["single"]
+            return max(N_AGENTS / single - split(TOTAL), 0.0)
+        return split(name)
 
     labels = {
         PLANT: PLANT,
@@ -609,23 +680,35 @@ def main(argv: list[str] | None = None) -> str:
     rows_b = []
     for name, label in labels.items():
         row = [label]
-        for res, b in cols:
+        for res, b, key in cols:
             if name == "pettingzoo" and b != 1:
                 row.append("—")
                 continue
-            t, total = part(res, b, name), res[f"split:{b}:{TOTAL}"]
+            t, total = part(res, b, name, key), res[f"split:{key}{b}:{TOTAL}"]
             row.append(f"{t * 1e6:.1f} µs ({t / total:.0%})")
         rows_b.append(row)
     t_b = table(head_b, rows_b)
 
-    # 5. the goals, from the rows above
-    def goal(text: str, target: float, before: float | None, after: float | None, low: bool):
+    # 5. the goals, from the rows above (after: the default backend; beside it the numpy one)
+    def goal(
+        text: str,
+        target: float,
+        before: float | None,
+        after: float | None,
+        low: bool,
+        reference: float | None = None,
+    ) -> list[str]:
         met = None if after is None else (after <= target if low else after >= target)
         row = [text]
         if old is not None:
             row.append(fx(before))
+        if numpy_rows:
+            row.append(fx(reference))
         row += [fx(after), "—" if met is None else ("met" if met else "**not met**")]
         return row
+
+    def vec(res: dict | None, b: int, key: str = "") -> float | None:
+        return None if res is None else res.get(f"vector:{key}{b}")
 
     goals = [
         goal(
@@ -634,28 +717,31 @@ def main(argv: list[str] | None = None) -> str:
             ratio(old["single"], mpe) if old else None,
             ratio(now["single"], mpe),
             low=False,
+            reference=ratio(now.get("single:numpy"), mpe),
         )
     ]
     for b in (1024, 8192):
         if b in args.batches:
-            vm = peer[f"vmas:{b}"]
-            goals.append(
-                goal(
-                    f"FormationVectorEnv ≥ 5 × VMAS (CPU, default threads) at num_envs = {b}",
-                    5.0,
-                    ratio(old[f"vector:{b}"], vm) if old else None,
-                    ratio(now[f"vector:{b}"], vm),
-                    low=False,
+            for vm, what in ((peer[f"vmas:{b}"], "(CPU, default threads)"),):
+                goals.append(
+                    goal(
+                        f"FormationVectorEnv ≥ 5 × VMAS {what} at num_envs = {b}",
+                        5.0,
+                        ratio(vec(old, b), vm),
+                        ratio(vec(now, b), vm),
+                        low=False,
+                        reference=ratio(vec(now, b, "numpy:"), vm),
+                    )
                 )
-            )
             vm1 = peer[f"vmas1:{b}"]
             goals.append(
                 goal(
                     f"(stricter) FormationVectorEnv ≥ 5 × VMAS with 1 thread at num_envs = {b}",
                     5.0,
-                    ratio(old[f"vector:{b}"], vm1) if old else None,
-                    ratio(now[f"vector:{b}"], vm1),
+                    ratio(vec(old, b), vm1),
+                    ratio(vec(now, b), vm1),
                     low=False,
+                    reference=ratio(vec(now, b, "numpy:"), vm1),
                 )
             )
     if 1024 in args.batches:
@@ -665,20 +751,24 @@ def main(argv: list[str] | None = None) -> str:
                 "FormationVectorEnv within 2 × of the numpy floor at num_envs = 1024 "
                 "(floor ÷ vector ≤ 2)",
                 2.0,
-                ratio(fl, old["vector:1024"]) if old else None,
-                ratio(fl, now["vector:1024"]),
+                ratio(fl, vec(old, 1024)),
+                ratio(fl, vec(now, 1024)),
                 low=True,
+                reference=ratio(fl, vec(now, 1024, "numpy:")),
             )
         )
     goals.append(
         [
             "step time no faster than linear in N (p ≤ 1, N ≥ 64)",
             *(["—"] if old is not None else []),
+            *(["—"] if numpy_rows else []),
             ", ".join(f"{k}: p = {v:.2f}" for k, v in tail_fit.items()),
             "met" if all(v <= 1.0 for v in tail_fit.values()) else "**not met**",
         ]
     )
-    head4 = ["goal"] + (["before"] if old is not None else []) + ["after", ""]
+    head4 = ["goal"] + (["before"] if old is not None else [])
+    head4 += ["after, numpy backend"] if numpy_rows else []
+    head4 += [f"after, {backend} backend" if numpy_rows else "after", ""]
     t4 = table(head4, goals)
 
     load_after = os.getloadavg()[0]
@@ -697,21 +787,27 @@ def main(argv: list[str] | None = None) -> str:
         from importlib.metadata import version
 
         versions_txt += f", mpe2 {version('mpe2')}"
+    if have("numba"):
+        from importlib.metadata import version
+
+        versions_txt += f", numba {version('numba')}"
     machine = (
         f"{platform.machine()}, {os.cpu_count()} logical CPUs, load average "
         f"{load_before:.2f} before / {load_after:.2f} after the run; {versions_txt}; "
-        f"formation_envs engines with {threads} thread(s) for large batches"
+        f"formation_envs engines with {threads} thread(s) for large batches, default backend "
+        f"{backend}"
     )
     report = "\n\n".join(
         [
             "## Single environments\n\n" + t1,
             "## Batched (distance task, N = 4)\n\nagent-steps/s = num_envs × N × steps/s.\n\n" + t2,
             "## Threads (FormationVectorEnv, distance task, this version)\n\n"
-            f"By default the fused pass runs on threads from {_thread_min()} copies on (below, "
-            "one thread whatever `threads=` says); this table forces the threaded pass at every "
-            "size to find the crossover. CPU time counts every thread; on an idle machine the "
-            "wall time of the threaded pass approaches its CPU time divided by the threads, on "
-            "a loaded one the second core is often not free.\n\n" + t_threads,
+            f"By default the numpy pass runs on threads from {_thread_min()} copies on and the "
+            f"numba kernel from {_thread_min('numba')} (below, one thread whatever `threads=` "
+            "says); this table forces the threaded pass at every size to find the crossover. "
+            "CPU time counts every thread; on an idle machine the wall time of the threaded "
+            "pass approaches its CPU time divided by the threads, on a loaded one the second "
+            "core is often not free.\n\n" + t_threads,
             "## Step time against N (one formation, FormationVectorEnv with num_envs = 1)\n\n"
             "Rings: displacement constraints (E = N); triangulated: distance constraints on a "
             "triangular lattice (E ≈ 3N).\n\n" + t3,
@@ -749,23 +845,32 @@ def main(argv: list[str] | None = None) -> str:
             "ξ = q̇ − v* computed once and shared by H^cl, the errors, the distances, the "
             "observations and the reward; the observations' finiteness is checked chunk by "
             "chunk while they are in cache). Outside a step (`Engine.infos()` after a reset) "
-            "the pass runs without the observations. From `THREAD_MIN_COPIES` copies on it "
-            "runs on `threads` threads (`threads=` on `Engine` and the vector envs, or "
-            "`$FORMATION_ENVS_THREADS`; default: the cores this process may use), each on a "
-            "contiguous slice of the copies; the results are bit-identical to one thread "
-            "(tests/test_core.py, tests/test_engine.py).\n\n"
+            'the pass runs without the observations. With `backend="numba"` (the default '
+            "`\"auto\"` when numba is installed: `pip install 'formation-envs[fast]'`) the "
+            "whole pass, and the plant's ZOH step, is one compiled call per step "
+            "(`formation_envs/kernels_numba.py`), bit-identical to the numpy reference "
+            '(tests/test_kernels_numba.py); rows marked numpy force `backend="numpy"`. Large '
+            "batches run on `threads` threads (`threads=` on `Engine` and the vector envs, or "
+            "`$FORMATION_ENVS_THREADS`; default: the cores this process may use): the numpy "
+            "pass from `core.THREAD_MIN_COPIES` copies, the numba kernel (`prange` over "
+            "slices of copies) from `kernels_numba.PARALLEL_MIN_COPIES`; the results are "
+            "bit-identical to one thread (tests/test_core.py, tests/test_engine.py, "
+            "tests/test_kernels_numba.py).\n\n"
         )
         args.output.parent.mkdir(parents=True, exist_ok=True)
         args.output.write_text(header + report + "\n", encoding="utf-8")
     return report
 
 
-def _thread_min() -> int | str:
+def _thread_min(backend: str = "numpy") -> int | str:
     try:
-        from formation_envs.core import THREAD_MIN_COPIES
+        if backend == "numba":
+            from formation_envs.kernels_numba import PARALLEL_MIN_COPIES as crossover
+        else:
+            from formation_envs.core import THREAD_MIN_COPIES as crossover
     except ImportError:
         return "—"
-    return THREAD_MIN_COPIES
+    return crossover
 
 
 def _default_threads() -> int:
