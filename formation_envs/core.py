@@ -574,7 +574,10 @@ class FormationSim:
             )
         q, qdot = np.empty_like(self._q), np.empty_like(self._qdot)
         force = np.ascontiguousarray(force, dtype=float)
-        finite = self._kernels.zoh_step(self._q, self._qdot, force, *self._zoh_tables, q, qdot)
+        unit = self._zoh.masses is None
+        finite = self._kernels.zoh_step(
+            self._q, self._qdot, force, *self._zoh_tables, unit, q, qdot
+        )
         self._q, self._qdot, self._step_finite = q, qdot, finite
 
     @property

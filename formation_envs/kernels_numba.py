@@ -86,6 +86,7 @@ class Plan:
     slots: Array
     sign: Array
     src0: Array
+    dyn: Array
     plus: Array
     minus: Array
 
@@ -100,7 +101,7 @@ class Plan:
         return (
             self.meta, self.cons, self.ctarget, self.groups, self.gweight, self.pairs,
             self.rows, self.rvertex, self.rtarget, self.slots, self.sign, self.src0,
-            self.plus, self.minus,
+            self.dyn, self.plus, self.minus,
         )  # fmt: skip
 
     @cached_property
@@ -156,7 +157,7 @@ class Plan:
         other2 = plan.agent if plan.other2 is None else plan.other2
         sign = np.ones(len(plan.agent)) if plan.err_sign is None else plan.err_sign[:, 0]
         pairs = formation.sensing_pairs
-        src0, plus, minus = _gather_tables(formation, builder)
+        src0, dyn, plus, minus = _gather_tables(formation, builder)
         meta = np.array(
             [
                 d,
@@ -185,15 +186,19 @@ class Plan:
             slots=np.stack([plan.other1, other2, plan.err_index], axis=1).astype(np.int64),
             sign=np.ascontiguousarray(sign, dtype=float),
             src0=src0,
+            dyn=dyn,
             plus=plus,
             minus=minus,
         )
 
 
-def _gather_tables(formation: Formation, builder: ObservationBuilder) -> tuple[Array, Array, Array]:
-    """``src0`` and the ``plus``/``minus`` index of every entry of the flattened agent rows
-    (N·size) into the source vector (see :class:`Plan`): the same fields as the numpy builder
-    writes (``ObservationBuilder.build_from_errors``), each one as a difference."""
+def _gather_tables(
+    formation: Formation, builder: ObservationBuilder
+) -> tuple[Array, Array, Array, Array]:
+    """``src0``, the measured entries ``dyn`` of the flattened agent rows (N·size) and their
+    ``plus``/``minus`` indices into the source vector (see :class:`Plan`): the same fields as
+    the numpy builder writes (``ObservationBuilder.build_from_errors``), each one as a
+    difference; every other entry is the template's."""
     lay, plan = builder.layout, builder._plan
     n, d, k_deg, size = formation.n_agents, formation.dim, lay.max_degree, lay.size
     off = lay.slot_offsets
@@ -220,21 +225,26 @@ def _gather_tables(formation: Formation, builder: ObservationBuilder) -> tuple[A
                     cols = base + first + np.arange(d)
                     plus[i, cols] = start + o * d + np.arange(d)
                     minus[i, cols] = start + i * d + np.arange(d)
-    return src0, plus.reshape(-1).astype(np.int64), minus.reshape(-1)
+    plus, minus = plus.reshape(-1).astype(np.int64), minus.reshape(-1)
+    # only the measured entries are gathered; the others are copied from the template
+    dyn = np.flatnonzero((plus != 1 + np.arange(n * size)) | (minus != 0)).astype(np.int64)
+    if not np.all(np.isfinite(template)):  # the kernel checks only the measured entries
+        raise ValueError("the observation template must be finite")
+    return src0, dyn, plus[dyn], minus[dyn]
 
 
 # ------------------------------------------------------------------------------ kernels
 @njit(cache=True)
-def zoh_step(q, qdot, force, decay, phi1, phi2, mass, q_out, qdot_out) -> bool:
+def zoh_step(q, qdot, force, decay, phi1, phi2, mass, unit_mass, q_out, qdot_out) -> bool:
     """The exact ZOH step of :func:`~formation_envs.dynamics.zoh_apply`, the same arithmetic:
-    a = u/m, q⁺ = (φ₁ q̇ + q) + φ₂ a, q̇⁺ = φ₁ a + e^{−a dt} q̇, coefficients (B, N); returns
-    whether every entry of q⁺ and q̇⁺ is finite."""
+    a = u/m (a = u when ``unit_mass``), q⁺ = (φ₁ q̇ + q) + φ₂ a, q̇⁺ = φ₁ a + e^{−a dt} q̇,
+    coefficients (B, N); returns whether every entry of q⁺ and q̇⁺ is finite."""
     bad = False
     for b in range(q.shape[0]):
         for i in range(q.shape[1]):
             p1, p2, dc, m = phi1[b, i], phi2[b, i], decay[b, i], mass[b, i]
             for c in range(q.shape[2]):
-                a = force[b, i, c] / m
+                a = force[b, i, c] if unit_mass else force[b, i, c] / m
                 v = qdot[b, i, c]
                 x = (p1 * v + q[b, i, c]) + p2 * a
                 w = p1 * a + dc * v
@@ -366,6 +376,7 @@ def _copies(
     slots,
     sign,
     src0,
+    dyn,
     plus,
     minus,
     obs,
@@ -386,7 +397,7 @@ def _copies(
     sq = np.empty(m_all * 3)
     rv = np.zeros((n_rows + 1, 3))
     src = src0.copy()  # [0 | template | q | q̇ | ξ | error fields], see Plan.build
-    row = plus.shape[0]
+    row = n * meta[_SIZE]
     at_q = 1 + row
     at_v, at_x, at_e = at_q + n * d, at_q + 2 * n * d, at_q + 3 * n * d
     flat = obs.reshape(obs.shape[0], row)
@@ -527,9 +538,11 @@ def _copies(
         # one tight loop over the row; bad: some entry is NaN or ±inf (x − x ≠ 0; an OR, not a
         # sum, which would chain every entry on the adder's latency)
         bad = False
-        for k in range(row):
-            v = obs.dtype.type(src[plus[k]] - src[minus[k]])
-            flat[b, k] = v
+        for k in range(row):  # the template (static fields, zeros), a contiguous copy
+            flat[b, k] = src0[1 + k]
+        for j in range(dyn.shape[0]):
+            v = obs.dtype.type(src[plus[j]] - src[minus[j]])
+            flat[b, dyn[j]] = v
             bad |= v - v != 0.0
         finite[b] = not bad
 
@@ -552,6 +565,7 @@ def _measure_serial(
     slots,
     sign,
     src0,
+    dyn,
     plus,
     minus,
     obs,
@@ -578,6 +592,7 @@ def _measure_serial(
         slots,
         sign,
         src0,
+        dyn,
         plus,
         minus,
         obs,
@@ -606,6 +621,7 @@ def _measure_parallel(
     slots,
     sign,
     src0,
+    dyn,
     plus,
     minus,
     obs,
@@ -635,6 +651,7 @@ def _measure_parallel(
             slots,
             sign,
             src0,
+            dyn,
             plus,
             minus,
             obs,
