@@ -28,6 +28,7 @@ Array = np.ndarray
 #: ``x.all()`` over the whole array without the method's Python-level dispatch (H6: a
 #: reduction costs microseconds at batch 1, and a step runs several).
 _all = partial(np.logical_and.reduce, axis=None)
+_any = partial(np.logical_or.reduce, axis=None)
 
 #: dtype kinds an action may have: float, int, unsigned int and bool (0/1, a lossless cast, as
 #: gymnasium's ``Box.contains`` has it); never complex (lossy), strings (parsing) or objects.
@@ -110,7 +111,7 @@ def episode_rewards(
         cost = np.where(np.isfinite(cost), cost, worst)
     worst = np.maximum(worst, cost)
     rewards = -dt * cost
-    if terminated.any():
+    if _any(terminated):
         remaining = np.maximum(horizon - steps, 0)
         rewards = rewards - np.where(terminated, dt * remaining * worst, 0.0)
     return worst, rewards

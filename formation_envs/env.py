@@ -169,6 +169,7 @@ class FormationParallelEnv(SingleEngineView, RenderMixin, ParallelEnv):
         n, d = cfg.n_agents, cfg.dim
         self.possible_agents = [f"agent_{i}" for i in range(n)]
         self.agent_index = {a: i for i, a in enumerate(self.possible_agents)}
+        self._n_agents = n
         self.agents: list[str] = []
         self.engine = Engine(cfg, num_envs=1)
         self.layout: ObservationLayout = cfg.layout
@@ -245,7 +246,10 @@ class FormationParallelEnv(SingleEngineView, RenderMixin, ParallelEnv):
             raise ActionError(
                 f"actions must be a dict agent -> force, got {type(actions).__name__}"
             )
-        if len(actions) != len(self.agents) or not all(a in actions for a in self.agents):
+        all_live = len(self.agents) == self._n_agents
+        if all_live and actions.keys() == self.agent_index.keys():
+            pass  # the usual case, one set comparison: every agent named, nothing else
+        elif len(actions) != len(self.agents) or not all(a in actions for a in self.agents):
             # an agent that has left (removed by a failure) may still be named: ignored (MPE2)
             missing = [a for a in self.agents if a not in actions]
             unknown = [a for a in actions if a not in self.agent_index]
@@ -254,7 +258,7 @@ class FormationParallelEnv(SingleEngineView, RenderMixin, ParallelEnv):
                     f"actions must name every live agent: missing {missing}, extra {unknown}"
                     f" (agents: {self.possible_agents})"
                 )
-        if len(self.agents) == cfg.n_agents:  # all agents live: stack in agent order
+        if all_live:  # all agents live: stack in agent order
             try:  # no dtype=: a string or complex action must not be converted (O(1) check)
                 force = np.array([actions[a] for a in self.possible_agents])
             except (ValueError, TypeError):  # the loop below names the culprit
@@ -283,6 +287,8 @@ class FormationParallelEnv(SingleEngineView, RenderMixin, ParallelEnv):
         return [a for a in self.possible_agents if alive[self.agent_index[a]]]
 
     def _per_agent(self, obs: Array) -> dict[str, Array]:
+        if len(self.agents) == self._n_agents:  # all live: rows in agent order
+            return dict(zip(self.possible_agents, obs, strict=True))
         return {a: obs[self.agent_index[a]] for a in self.agents}
 
     def _infos(self, infos: dict[str, Array]) -> dict[str, dict]:
