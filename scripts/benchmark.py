@@ -697,6 +697,7 @@ def main(argv: list[str] | None = None) -> str:
         after: float | None,
         low: bool,
         reference: float | None = None,
+        caveat: str = "",
     ) -> list[str]:
         met = None if after is None else (after <= target if low else after >= target)
         row = [text]
@@ -704,8 +705,20 @@ def main(argv: list[str] | None = None) -> str:
             row.append(fx(before))
         if numpy_rows:
             row.append(fx(reference))
-        row += [fx(after), "—" if met is None else ("met" if met else "**not met**")]
+        verdict = "—" if met is None else ("met" if met else "**not met**")
+        row += [fx(after), verdict + (caveat if met else "")]
         return row
+
+    def vmas_caveat(b: int) -> str:
+        """A note when VMAS at its default threads ran far slower than with one (its OpenMP
+        workers spinning for a core other jobs hold): then "met" is no fair result."""
+        vm, vm1 = peer[f"vmas:{b}"], peer[f"vmas1:{b}"]
+        if vm is None or vm1 is None or vm >= 0.5 * vm1:
+            return ""
+        return (
+            f" (**not a fair result**: VMAS at its default threads ran {vm1 / vm:.0f} × slower "
+            "than with 1 thread under this load; see the 1-thread row)"
+        )
 
     def vec(res: dict | None, b: int, key: str = "") -> float | None:
         return None if res is None else res.get(f"vector:{key}{b}")
@@ -731,6 +744,7 @@ def main(argv: list[str] | None = None) -> str:
                         ratio(vec(now, b), vm),
                         low=False,
                         reference=ratio(vec(now, b, "numpy:"), vm),
+                        caveat=vmas_caveat(b),
                     )
                 )
             vm1 = peer[f"vmas1:{b}"]
