@@ -32,6 +32,11 @@ per-agent observations of the own velocity and the relative positions of its nei
 (numpy's BLAS is limited to one thread); formation_envs uses ``--threads`` threads (default:
 the cores available) for large batches; VMAS uses torch's default intra-op threads.
 
+This version's rows run its default backend (``"auto"``: numba when installed, see
+``formation_envs.core.resolve_backend``); with numba installed the numpy backend's rows stand
+beside them (single env, FormationVectorEnv, Engine.step, the breakdown, the goals), and the
+threads table adds numba's ``prange`` crossover. Older versions (``--before``) run numpy.
+
 Peers are optional (``pip install 'formation-envs[bench]'``); a missing one is reported as such.
 Timing: wall clock, each row the best of ``--repeats`` rounds of ``--seconds``.
 
