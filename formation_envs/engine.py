@@ -28,6 +28,7 @@ Array = np.ndarray
 #: ``x.all()`` over the whole array without the method's Python-level dispatch (H6: a
 #: reduction costs microseconds at batch 1, and a step runs several).
 _all = partial(np.logical_and.reduce, axis=None)
+_any = partial(np.logical_or.reduce, axis=None)
 
 #: dtype kinds an action may have: float, int, unsigned int and bool (0/1, a lossless cast, as
 #: gymnasium's ``Box.contains`` has it); never complex (lossy), strings (parsing) or objects.
@@ -110,7 +111,7 @@ def episode_rewards(
         cost = np.where(np.isfinite(cost), cost, worst)
     worst = np.maximum(worst, cost)
     rewards = -dt * cost
-    if terminated.any():
+    if _any(terminated):
         remaining = np.maximum(horizon - steps, 0)
         rewards = rewards - np.where(terminated, dt * remaining * worst, 0.0)
     return worst, rewards
@@ -165,6 +166,10 @@ class Engine:
         threads: threads of the simulator's fused pass (infos and observations) for large
             batches; default: the cores available (:func:`~formation_envs.core.default_threads`,
             ``$FORMATION_ENVS_THREADS``). Results do not depend on it.
+        backend: the fused pass's implementation, ``"numpy"`` (the reference), ``"numba"``
+            (the compiled kernel, ``pip install 'formation-envs[fast]'``) or ``"auto"``
+            (:func:`~formation_envs.core.resolve_backend`; default ``$FORMATION_ENVS_BACKEND``,
+            else ``"auto"``). Results do not depend on it.
 
     Besides the state in ``sim`` (``sim.masses``/``sim.friction`` are the *true* plant values,
     which differ from ``config.masses``/``config.friction`` under model mismatch), the engine
@@ -173,7 +178,13 @@ class Engine:
     :class:`~formation_envs.perturbations.Perturbations`, ``None`` when every condition is off).
     """
 
-    def __init__(self, config: EnvConfig, num_envs: int = 1, threads: int | None = None) -> None:
+    def __init__(
+        self,
+        config: EnvConfig,
+        num_envs: int = 1,
+        threads: int | None = None,
+        backend: str | None = None,
+    ) -> None:
         if isinstance(num_envs, bool) or not isinstance(num_envs, int | np.integer) or num_envs < 1:
             raise ConfigError(f"num_envs must be a positive integer, got {num_envs!r}")
         self.config = config
@@ -186,6 +197,7 @@ class Engine:
             np.broadcast_to(config.target_velocity, (b, d)).copy(),
             config.dt,
             threads=threads,
+            backend=backend,
         )
         self.layout = config.layout
         self.rngs = [np.random.default_rng() for _ in range(b)]
@@ -322,11 +334,16 @@ class Engine:
             sim.set_state(q_prev[~finite], qdot_prev[~finite], ~finite)
         if pert is not None:
             pert.advance(sim, self.rngs)
-        with np.errstate(over="ignore"):  # a finite float64 state can overflow float32
-            if pert is None:  # the fused pass: infos and observations of the new state at once
-                sim.measure(np.float32)
+        if pert is None and sim.backend == "numba":  # compiled: no numpy warnings to silence
+            sim.measure(np.float32)
             infos = self.infos(effort)
-            obs = self.observations()  # with conditions: delayed, noisy, failure-masked
+            obs = sim.observations(np.float32)
+        else:
+            with np.errstate(over="ignore"):  # a finite float64 state can overflow float32
+                if pert is None:  # the fused pass: infos and observations of the new state
+                    sim.measure(np.float32)
+                infos = self.infos(effort)
+                obs = self.observations()  # with conditions: delayed, noisy, failure-masked
         hamiltonian = infos["hamiltonian"]
         cost = hamiltonian + cfg.effort_weight * effort  # c_k, the per-step cost
         if all_finite and _all(np.isfinite(cost)) and self._obs_finite(obs):
