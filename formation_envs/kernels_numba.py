@@ -41,8 +41,10 @@ KIND_CODES: dict[str, int] = {
     "signed_area": 4,
 }
 #: From this many copies on the kernel runs over the copies on ``threads`` threads (below, the
-#: serial kernel: a parallel launch costs more than it saves).
-PARALLEL_MIN_COPIES = 16384
+#: serial kernel: a parallel launch costs more than it saves). On the idle 2-core machine two
+#: threads were 0.89x one thread at 32 copies and 1.08-1.47x from 1024 to 8192 (docs/benchmark.md,
+#: "Threads"); on a machine whose other cores are busy they are slower: pass ``threads=1``.
+PARALLEL_MIN_COPIES = 1024
 #: The parallel kernel splits the copies into this many slices per thread (scheduled as the
 #: threading layer does; more slices even out a thread that starts late).
 CHUNKS_PER_THREAD = 4
