@@ -43,9 +43,9 @@ def _state(config, bsz: int, rng: np.random.Generator) -> tuple[np.ndarray, np.n
     return target + 0.3 * rng.normal(size=shape), rng.normal(size=shape)
 
 
-@pytest.fixture
-def threaded(monkeypatch) -> list[int]:
-    """Every batch of ≥ 2 copies takes the threaded path; records the pool sizes used."""
+def spy_numpy_pool(monkeypatch) -> list[int]:
+    """Every batch of ≥ 2 copies takes the numpy pass's threaded path; returns the list the
+    pool sizes used are recorded in."""
     monkeypatch.setattr(core, "THREAD_MIN_COPIES", 2)
     monkeypatch.setenv(core.BACKEND_ENV, "numpy")  # the numpy pass's threads (numba: its tests)
     used: list[int] = []
@@ -57,6 +57,12 @@ def threaded(monkeypatch) -> list[int]:
 
     monkeypatch.setattr(core, "_pool", spy)
     return used
+
+
+@pytest.fixture
+def threaded(monkeypatch) -> list[int]:
+    """Every batch of ≥ 2 copies takes the threaded path; records the pool sizes used."""
+    return spy_numpy_pool(monkeypatch)
 
 
 def _measure(sim: FormationSim, dtype) -> tuple[dict[str, np.ndarray], np.ndarray]:

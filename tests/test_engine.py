@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import test_vector  # the batched-equals-single tests, rerun here on the threaded path
+from test_core import spy_numpy_pool
 
 from formation_envs import TASKS, core
 from formation_envs.config import make_config
@@ -19,22 +20,13 @@ TASK_NAMES = sorted(TASKS)
 def threaded(monkeypatch) -> list[int]:
     """Every engine built here takes the threaded path for ≥ 2 copies, with 3 threads (so
     slices are uneven); records the pool sizes used (the test fails if none was)."""
-    monkeypatch.setattr(core, "THREAD_MIN_COPIES", 2)
-    monkeypatch.setenv(core.BACKEND_ENV, "numpy")  # the numpy pass's threads (numba: its tests)
     monkeypatch.setenv(core.THREADS_ENV, "3")
-    used: list[int] = []
-    pool = core._pool
-
-    def spy(workers: int):
-        used.append(workers)
-        return pool(workers)
-
-    monkeypatch.setattr(core, "_pool", spy)
-    return used
+    return spy_numpy_pool(monkeypatch)
 
 
-def _run(engine: Engine, steps: int, seed: int) -> list:
-    """Seeded resets, random bounded forces, same-step autoresets; every output recorded."""
+def record_run(engine: Engine, steps: int, seed: int, states: bool = False) -> list:
+    """Seeded resets, random bounded forces, same-step autoresets; every output recorded
+    (with ``states``, the plant state q, q̇ after each step too)."""
     b, cfg = engine.num_envs, engine.config
     for c in range(b):
         engine.seed(seed + c, c)
@@ -45,6 +37,8 @@ def _run(engine: Engine, steps: int, seed: int) -> list:
         res = engine.step(force)
         out += [res.observations.copy(), res.rewards, res.terminated, res.truncated]
         out += [res.infos[k] for k in sorted(res.infos)]
+        if states:
+            out += [engine.sim.q.copy(), engine.sim.qdot.copy()]
         done = res.terminated | res.truncated
         if done.any():
             out.append(engine.reset(np.flatnonzero(done)).copy())
@@ -57,9 +51,9 @@ def test_threaded_engine_equals_one_thread(task, conditions, threaded):
     """11 copies, 3 threads vs 1: every observation, reward, flag and info bit-identical,
     across autoresets (max_steps = 7) and under the hardest condition bundle."""
     cfg = make_config(task, max_steps=7, conditions=conditions)
-    one = _run(Engine(cfg, 11, threads=1), 20, seed=4)
+    one = record_run(Engine(cfg, 11, threads=1), 20, seed=4)
     assert threaded == []
-    three = _run(Engine(cfg, 11), 20, seed=4)  # threads from the env variable: 3
+    three = record_run(Engine(cfg, 11), 20, seed=4)  # threads from the env variable: 3
     assert threaded and set(threaded) == {2}
     assert len(one) == len(three)
     for a, b in zip(one, three, strict=True):

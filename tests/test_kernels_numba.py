@@ -10,6 +10,7 @@ import sys
 
 import numpy as np
 import pytest
+from test_engine import record_run
 
 from formation_envs import TASKS, Bearing, Displacement, Distance, Formation, core
 from formation_envs.conditions import BENCHMARK_CONDITIONS
@@ -37,25 +38,6 @@ def kernels(monkeypatch):
     return kernels_numba
 
 
-def _run(engine: Engine, steps: int, seed: int) -> list[np.ndarray]:
-    """Seeded resets, random bounded forces, same-step autoresets; every output recorded."""
-    b, cfg = engine.num_envs, engine.config
-    for c in range(b):
-        engine.seed(seed + c, c)
-    out = [engine.reset().copy()]
-    rng = np.random.default_rng(seed)
-    for _ in range(steps):
-        force = rng.uniform(-0.5, 0.5, (b, cfg.n_agents, cfg.dim)) * min(cfg.max_force, 20.0)
-        res = engine.step(force)
-        out += [res.observations.copy(), res.rewards, res.terminated, res.truncated]
-        out += [res.infos[k] for k in sorted(res.infos)]
-        out += [engine.sim.q.copy(), engine.sim.qdot.copy()]
-        done = res.terminated | res.truncated
-        if done.any():
-            out.append(engine.reset(np.flatnonzero(done)).copy())
-    return out
-
-
 def _assert_same(a: list[np.ndarray], b: list[np.ndarray]) -> None:
     assert len(a) == len(b)
     for k, (x, y) in enumerate(zip(a, b, strict=True)):
@@ -69,9 +51,9 @@ def test_every_preset_is_bit_identical(task, preset, kernels):
     rewards, flags, infos and the state equal the numpy reference's, bit for bit, across
     autoresets (max_steps = 6)."""
     cfg = make_config(task, preset=preset, max_steps=6)
-    want = _run(Engine(cfg, 5, threads=1, backend="numpy"), 14, seed=3)
+    want = record_run(Engine(cfg, 5, threads=1, backend="numpy"), 14, seed=3, states=True)
     for threads in (1, 2):
-        got = _run(Engine(cfg, 5, threads=threads, backend="numba"), 14, seed=3)
+        got = record_run(Engine(cfg, 5, threads=threads, backend="numba"), 14, seed=3, states=True)
         _assert_same(want, got)
 
 
@@ -81,8 +63,8 @@ def test_every_condition_bundle_is_bit_identical(task, conditions, kernels):
     """Every task under every benchmark condition bundle (noise, delay, failures, mismatch …:
     the numba pass computes the infos there), 4 copies over 2 threads."""
     cfg = make_config(task, max_steps=5, conditions=conditions)
-    want = _run(Engine(cfg, 4, threads=1, backend="numpy"), 12, seed=8)
-    got = _run(Engine(cfg, 4, threads=2, backend="numba"), 12, seed=8)
+    want = record_run(Engine(cfg, 4, threads=1, backend="numpy"), 12, seed=8, states=True)
+    got = record_run(Engine(cfg, 4, threads=2, backend="numba"), 12, seed=8, states=True)
     _assert_same(want, got)
 
 
