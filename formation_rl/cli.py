@@ -56,7 +56,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="python train.py",
         description="Train residual/pure RL formation controllers (stable-baselines3: "
         f"{', '.join(a.upper() for a in ALGOS)}); with no arguments, the main job (residual "
-        "PPO, distance task, 'hard' conditions, ~10 min).",
+        "PPO, distance task, 'hard' conditions, ~4 min on an idle 2-core CPU).",
     )
     p.add_argument("--task", default=None, help=f"task name (default: {MAIN_TASK})")
     p.add_argument(
@@ -78,7 +78,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--timesteps",
         type=int,
         default=None,
-        help=f"total agent-steps (default {MAIN_TIMESTEPS}: ≈ 10 min); with --resume, a new "
+        help=f"total agent-steps (default {MAIN_TIMESTEPS}: ≈ 4 min); with --resume, a new "
         "total above the run's current count",
     )
     p.add_argument("--seed", type=int, default=None, help="seed k (default: 0)")
