@@ -14,8 +14,8 @@ from typing import Any
 from formation_rl.action_maps import MODES, make_action_map
 from formation_rl.algorithms import ALGOS, check_hparams, resolve_hparams
 
-#: Default budget of the main job (agent-steps): ≈ 10 min single-threaded on an otherwise idle
-#: core of the 2-core machine (training steps/s: docs/rl_benchmark.md, "Training cost").
+#: Default budget of the main job (agent-steps): ≈ 4 min single-threaded on the idle 2-core
+#: machine (measured end to end: docs/training_speed.md, "The main job's budget").
 MAIN_TIMESTEPS = 5_000_000
 MAIN_TASK = "distance"
 MAIN_CONDITIONS = "hard"
