@@ -25,6 +25,7 @@ from formation_rl.config import (
     MAIN_TASK,
     MAIN_TIMESTEPS,
     N_ENVS,
+    REWARD_CLIP,
     TrainConfig,
 )
 from formation_rl.runs import default_run_dir, read_run
@@ -44,6 +45,7 @@ CONFIG_FLAGS: tuple[tuple[str, str, Any], ...] = (
     ("--residual-scale", "residual_scale", None),
     ("--tank-capacity", "tank_capacity", None),
     ("--tank-initial", "tank_initial", None),
+    ("--reward-clip", "reward_clip", None),
     ("--preset", "preset", None),
     ("--checkpoint-every", "checkpoint_every", None),
     ("--eval-episodes", "eval_episodes", EVAL_EPISODES),
@@ -142,6 +144,14 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=None,
         help="--mode passive: initial tank level T_0 per agent, J (default: formation_rl.tank)",
+    )
+    p.add_argument(
+        "--reward-clip",
+        type=float,
+        default=None,
+        help="VecNormalize's bound on a normalised reward |r/σ_R| (default: SB3's "
+        f"{REWARD_CLIP:g}); it also bounds a collision's rest-of-horizon charge as the learner "
+        "sees it (scripts/termination_scale.py)",
     )
     p.add_argument("--preset", default=None, help="env preset (default: random starts)")
     p.add_argument(

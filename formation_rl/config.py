@@ -31,6 +31,10 @@ N_ENVS = 8
 TORCH_THREADS = 1
 #: Formation copy c of a run with --seed k is seeded ENV_SEED_STRIDE · k + c.
 ENV_SEED_STRIDE = 1000
+#: VecNormalize's bound on a normalised reward, |r / σ_R| ≤ REWARD_CLIP (SB3's default). It also
+#: bounds the rest-of-horizon charge of a terminated episode as the learner sees it
+#: (scripts/termination_scale.py, docs/rl_benchmark.md); --reward-clip changes it.
+REWARD_CLIP = 10.0
 
 
 @dataclass
@@ -50,6 +54,7 @@ class TrainConfig:
     residual_scale: float | None = None
     tank_capacity: float | None = None
     tank_initial: float | None = None
+    reward_clip: float | None = None  # None: REWARD_CLIP
     preset: str | None = None
     checkpoint_every: int | None = None
     eval_episodes: int = EVAL_EPISODES
@@ -86,6 +91,14 @@ class TrainConfig:
             raise ValueError(f"--seed must be a non-negative integer, got {self.seed!r}")
         if self.checkpoint_every is not None and self.checkpoint_every < 1:
             raise ValueError(f"--checkpoint-every must be ≥ 1, got {self.checkpoint_every}")
+        if self.reward_clip is not None and not (
+            isinstance(self.reward_clip, (int, float))
+            and not isinstance(self.reward_clip, bool)
+            and 0 < self.reward_clip < float("inf")
+        ):
+            raise ValueError(
+                f"--reward-clip must be a positive finite number, got {self.reward_clip!r}"
+            )
         if self.stagger and self.centralised:
             raise ValueError(
                 "--stagger spreads the copies of the parameter-sharing env; drop --centralised"

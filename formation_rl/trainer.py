@@ -34,7 +34,13 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from formation_rl import curves, runs
 from formation_rl.algorithms import algo_class, get_algorithm, model_kwargs
-from formation_rl.config import ENV_SEED_STRIDE, EVAL_SEED, TORCH_THREADS, TrainConfig
+from formation_rl.config import (
+    ENV_SEED_STRIDE,
+    EVAL_SEED,
+    REWARD_CLIP,
+    TORCH_THREADS,
+    TrainConfig,
+)
 from formation_rl.evaluation import compare, env_fingerprint, episode_costs
 from formation_rl.policy import live_policy
 from formation_rl.tank import make_tanks
@@ -102,7 +108,10 @@ def make_train_env(cfg: TrainConfig):
     from stable_baselines3.common.vec_env import VecNormalize
 
     gamma = {**get_algorithm(cfg.algo).defaults, **cfg.hparams}["gamma"]
-    return VecNormalize(make_base_env(cfg), norm_obs=True, norm_reward=True, gamma=gamma)
+    clip = REWARD_CLIP if cfg.reward_clip is None else float(cfg.reward_clip)
+    return VecNormalize(
+        make_base_env(cfg), norm_obs=True, norm_reward=True, gamma=gamma, clip_reward=clip
+    )
 
 
 def seed_envs(venv, cfg: TrainConfig, seed: int) -> None:

@@ -41,8 +41,22 @@ def test_hyperparameters_use_the_env_episode_and_agents():
         ({"checkpoint_every": 0}, "--checkpoint-every must be ≥ 1"),
         ({"n_envs": 1001}, "--n-envs must be ≤ 1000"),
         ({"algo": "dqn"}, "--algo must be one of"),
+        ({"reward_clip": 0.0}, "--reward-clip must be a positive finite number"),
+        ({"reward_clip": float("inf")}, "--reward-clip must be a positive finite number"),
+        ({"reward_clip": "10"}, "--reward-clip must be a positive finite number"),
     ],
 )
 def test_bad_values_name_the_argument(kw, match):
     with pytest.raises(ValueError, match=match):
         TrainConfig(**kw)
+
+
+def test_reward_clip_reaches_vecnormalize_and_old_runs_keep_theirs():
+    from formation_rl import trainer
+    from formation_rl.config import REWARD_CLIP
+
+    assert TrainConfig.from_dict({"task": "bearing"}).reward_clip is None  # an old run.json
+    default = trainer.make_train_env(TrainConfig(task="bearing", n_envs=1))
+    wide = trainer.make_train_env(TrainConfig(task="bearing", n_envs=1, reward_clip=1000.0))
+    assert (default.clip_reward, wide.clip_reward) == (REWARD_CLIP, 1000.0)
+    default.close(), wide.close()

@@ -1,0 +1,50 @@
+"""scripts/termination_scale.py: a collision's charge in the learner's reward units.
+
+Checked on a shipped model against the page's committed data (the same terminated episodes)
+and against VecNormalize itself (the share kept is what its clipping lets through)."""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+MODEL = ROOT / "models" / "bearing-hard-residual-seed0"  # one collision on the page's episodes
+
+
+def load_script():
+    spec = importlib.util.spec_from_file_location(
+        "termination_scale", ROOT / "scripts" / "termination_scale.py"
+    )
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["termination_scale"] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.skipif(not MODEL.is_dir(), reason=f"{MODEL.name} is not shipped")
+def test_terminations_match_the_page_and_the_clip_bounds_what_is_kept():
+    script = load_script()
+    row = script.scale_row(MODEL, script.EPISODES)
+    data = ROOT / "docs" / "data" / "rl_benchmark" / "bearing-hard.csv"
+    rows = [
+        r for r in csv.DictReader(data.open()) if r["policy"] == "residual" and r["run_seed"] == "0"
+    ]
+    assert len(rows) == script.EPISODES
+    assert row is not None and row["terminated"] == sum(r["terminated"] == "1" for r in rows)
+    assert row["clip"] == 10.0 and row["sigma"] > 0
+    # VecNormalize keeps every step's |r|/σ_R up to the clip: a share ≤ 1, and < 1 as soon as
+    # a terminal reward exceeds the clip
+    assert 0 < row["kept"] <= 1
+    if np.any(row["terminal"] > row["clip"]):
+        assert row["kept"] < 1
+
+
+def test_no_models_is_a_clear_error(tmp_path, capsys):
+    assert load_script().main(["--models", str(tmp_path / "*")]) == 2
+    assert "error: no model directory" in capsys.readouterr().err
