@@ -25,12 +25,11 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from baselines.evaluate import BATCH, load_policy, make_env
+from baselines.rollout import rollout
+from formation_rl.policy import load_vecnormalize
 
-from baselines.evaluate import BATCH, load_policy, make_env  # noqa: E402
-from baselines.rollout import rollout  # noqa: E402
-from formation_rl.policy import load_vecnormalize  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 EVAL_SEED, EPISODES = 1_000_000, 32  # the benchmark's evaluation episodes
 
