@@ -27,20 +27,21 @@ import numpy as np
 
 from baselines.evaluate import BATCH, load_policy, make_env
 from baselines.rollout import rollout
+from formation_rl.config import EVAL_SEED, TrainConfig
 from formation_rl.policy import load_vecnormalize
 
 ROOT = Path(__file__).resolve().parents[1]
-
-EVAL_SEED, EPISODES = 1_000_000, 32  # the benchmark's evaluation episodes
+#: The benchmark's evaluation episodes, seeds EVAL_SEED … (scripts/rl_benchmark.py).
+EPISODES = 32
 
 
 def scale_row(model: Path, episodes: int) -> dict | None:
     """The terminal rewards of ``model``'s terminated evaluation episodes, in units of σ_R."""
-    cfg = json.loads((model / "run.json").read_text())["config"]
+    cfg = TrainConfig.from_dict(json.loads((model / "run.json").read_text())["config"])
     vecnorm = load_vecnormalize(model / "vecnormalize.pkl")
     sigma = float(np.sqrt(vecnorm.ret_rms.var + vecnorm.epsilon))
     clip = float(vecnorm.clip_reward)
-    env = make_env(cfg["task"], cfg.get("preset"), cfg["conditions"])
+    env = make_env(cfg.task, cfg.preset, cfg.conditions, **cfg.env_kwargs)
     policy = load_policy(str(model), env)
     traces = rollout(env, policy, range(EVAL_SEED, EVAL_SEED + episodes), max_batch=BATCH)
     env.close()

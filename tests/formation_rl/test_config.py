@@ -59,4 +59,5 @@ def test_reward_clip_reaches_vecnormalize_and_old_runs_keep_theirs():
     default = trainer.make_train_env(TrainConfig(task="bearing", n_envs=1))
     wide = trainer.make_train_env(TrainConfig(task="bearing", n_envs=1, reward_clip=1000.0))
     assert (default.clip_reward, wide.clip_reward) == (REWARD_CLIP, 1000.0)
-    default.close(), wide.close()
+    default.close()
+    wide.close()

@@ -48,3 +48,9 @@ def test_terminations_match_the_page_and_the_clip_bounds_what_is_kept():
 def test_no_models_is_a_clear_error(tmp_path, capsys):
     assert load_script().main(["--models", str(tmp_path / "*")]) == 2
     assert "error: no model directory" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(not MODEL.is_dir(), reason=f"{MODEL.name} is not shipped")
+def test_no_episodes_is_a_clear_error(capsys):
+    assert load_script().main(["--models", str(MODEL), "--episodes", "0"]) == 2
+    assert "error: --episodes must be at least 1, got 0" in capsys.readouterr().err
