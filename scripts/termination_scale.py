@@ -81,8 +81,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: --episodes must be at least 1, got {args.episodes}", file=sys.stderr)
         return 2
     print(
-        "| model | σ_R | clip | terminated | terminal |r_τ|/σ_R: min, median, max "
-        "| share of the terminated episodes' |reward| the learner sees |"
+        "| model | σ_R | clip | terminated | terminal \\|r_τ\\|/σ_R: min, median, max "
+        "| share of the terminated episodes' \\|reward\\| the learner sees |"
     )
     print("|---|---|---|---|---|---|")
     for model in models:
