@@ -1,11 +1,18 @@
 """The trained policies shipped under models/ (README, "Shipped policies") reproduce the
 benchmark's rows.
 
-One model of each mode present is evaluated through ``baselines.evaluate`` on its own task and
-conditions, on the benchmark's episodes, and every episode's cost, termination and success
-must equal the row of ``docs/data/rl_benchmark/<task>-<conditions>.csv`` (the page's data)
-for that mode and seed. Skipped, with the reason, while no models have been exported yet
-(``python scripts/rl_benchmark.py --export-models models``)."""
+One model of each mode present on the main job's task and conditions (distance, "hard") is
+evaluated through ``baselines.evaluate`` on the benchmark's episodes: every episode's
+termination and success must equal the row of ``docs/data/rl_benchmark/<task>-<conditions>.csv``
+(the page's data) for that mode and seed, and its cost must match to ``COST_RTOL``. The rows
+were computed on another machine, and torch's float32 kernels round differently on other CPUs:
+measured on 2026-12-19 (docs/model_drift.md), the 30 seed-0 models' episode costs differed from
+their rows by per-model medians of 1e-9 to 2e-8 relative, on distance/hard by at most 5e-8; a
+wrong model, statistics file, action map or episode seed moves them by orders of magnitude
+more. (On tasks where agents can collide, angle and heterogeneous above all, a few episodes
+are chaotic and differed by up to 10%, so they are not the check.) Skipped, with the reason,
+while no models have been exported yet (``python scripts/rl_benchmark.py --export-models
+models``)."""
 
 from __future__ import annotations
 
@@ -22,9 +29,15 @@ MODELS = ROOT / "models"
 DATA = ROOT / "docs" / "data" / "rl_benchmark"
 
 
+#: The task and conditions whose shipped models are checked (the main job's: no collisions).
+CHECKED = "distance-hard"
+#: Relative tolerance on an episode's cost against the committed row (module docstring).
+COST_RTOL = 1e-6
+
+
 def one_model_per_mode() -> list[Path]:
     found: dict[str, Path] = {}
-    for run in sorted(MODELS.glob(f"*/{RUN_JSON}")):
+    for run in sorted(MODELS.glob(f"{CHECKED}-*/{RUN_JSON}")):
         mode = json.loads(run.read_text())["config"]["mode"]
         found.setdefault(mode, run.parent)
     return list(found.values())
@@ -63,6 +76,6 @@ def test_shipped_model_reproduces_its_benchmark_row(model):
         conditions=cfg["conditions"],
         env_kwargs=dict(cfg["env_kwargs"]),
     )
-    np.testing.assert_allclose([m.cost for m in metrics], row.cost[k], rtol=1e-9)
+    np.testing.assert_allclose([m.cost for m in metrics], row.cost[k], rtol=COST_RTOL)
     assert [m.terminated for m in metrics] == row.terminated[k].tolist()
     assert [m.success for m in metrics] == row.success[k].tolist()

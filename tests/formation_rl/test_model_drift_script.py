@@ -1,0 +1,54 @@
+"""scripts/model_drift.py: a shipped model against its committed benchmark row."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+MODEL = ROOT / "models" / "distance-hard-residual-seed0"
+
+
+def load_script():
+    spec = importlib.util.spec_from_file_location(
+        "model_drift", ROOT / "scripts" / "model_drift.py"
+    )
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["model_drift"] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.skipif(not MODEL.is_dir(), reason=f"{MODEL.name} is not shipped")
+def test_a_shipped_model_matches_its_row_and_another_seeds_row_does_not(tmp_path, capsys):
+    script = load_script()
+    d = script.drift(MODEL)
+    assert d["terminated"] and d["success"] and d["max"] < 1e-6
+    # the same model posing as seed 1: its costs are compared with seed 1's row and differ
+    fake = tmp_path / "distance-hard-residual-seed1"
+    fake.mkdir()
+    for f in MODEL.iterdir():
+        text = f.read_bytes()
+        if f.name == "run.json":
+            text = text.replace(b'"seed": 0', b'"seed": 1')
+        (fake / f.name).write_bytes(text)
+    assert script.drift(fake)["max"] > 1e-3
+    (fake / "run.json").write_bytes(
+        (fake / "run.json").read_bytes().replace(b'"seed": 1', b'"seed": 7')
+    )
+    with pytest.raises(ValueError, match="has no row for"):
+        script.drift(fake)
+    assert script.main(["--models", str(MODEL)]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0] == script.HEADER.splitlines()[0] and out[2].startswith(f"| {MODEL.name} |")
+
+
+def test_no_model_directories_is_an_error(tmp_path, capsys):
+    script = load_script()
+    with pytest.raises(SystemExit) as exc:
+        script.main(["--models", str(tmp_path / "none*")])
+    assert exc.value.code == 2
+    assert "error: no model directories" in capsys.readouterr().err
