@@ -443,7 +443,8 @@ def render_page(
         f"{SECTIONS[8]}\n",
         "`models/<task>-<conditions>-<mode>-seed<k>/` (written by `--export-models models`) "
         "holds a run's final model, its VecNormalize statistics and run.json. Its row of "
-        "this page is reproduced, episode by episode, by\n\n"
+        "this page is reproduced, episode by episode (exactly on the machine that ran the "
+        "benchmark; on another CPU see docs/model_drift.md), by\n\n"
         f"    {evaluate_command}\n",
         f"{SECTIONS[9]}\n",
         f"{START}{analysis}{END}\n",
