@@ -42,3 +42,18 @@ def train_args(out, *extra, algo="ppo", timesteps=1024, evaluate=False) -> list[
     if not evaluate:
         args.append("--no-eval")
     return args
+
+
+def load_script(name: str):
+    """``scripts/<name>.py`` as a module (registered in ``sys.modules`` under ``name``, so its
+    dataclasses and pickles resolve)."""
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "scripts" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module

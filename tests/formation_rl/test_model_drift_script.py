@@ -2,29 +2,18 @@
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from pathlib import Path
 
 import pytest
+from rl_helpers import load_script
 
 ROOT = Path(__file__).resolve().parents[2]
 MODEL = ROOT / "models" / "distance-hard-residual-seed0"
 
 
-def load_script():
-    spec = importlib.util.spec_from_file_location(
-        "model_drift", ROOT / "scripts" / "model_drift.py"
-    )
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["model_drift"] = module
-    spec.loader.exec_module(module)
-    return module
-
-
 @pytest.mark.skipif(not MODEL.is_dir(), reason=f"{MODEL.name} is not shipped")
 def test_a_shipped_model_matches_its_row_and_another_seeds_row_does_not(tmp_path, capsys):
-    script = load_script()
+    script = load_script("model_drift")
     d = script.drift(MODEL)
     assert d["terminated"] and d["success"] and d["max"] < 1e-6
     # the same model posing as seed 1: its costs are compared with seed 1's row and differ
@@ -47,7 +36,7 @@ def test_a_shipped_model_matches_its_row_and_another_seeds_row_does_not(tmp_path
 
 
 def test_no_model_directories_is_an_error(tmp_path, capsys):
-    script = load_script()
+    script = load_script("model_drift")
     with pytest.raises(SystemExit) as exc:
         script.main(["--models", str(tmp_path / "none*")])
     assert exc.value.code == 2

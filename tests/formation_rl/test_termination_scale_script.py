@@ -6,30 +6,19 @@ and against VecNormalize itself (the share kept is what its clipping lets throug
 from __future__ import annotations
 
 import csv
-import importlib.util
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from rl_helpers import load_script
 
 ROOT = Path(__file__).resolve().parents[2]
 MODEL = ROOT / "models" / "bearing-hard-residual-seed0"  # one collision on the page's episodes
 
 
-def load_script():
-    spec = importlib.util.spec_from_file_location(
-        "termination_scale", ROOT / "scripts" / "termination_scale.py"
-    )
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["termination_scale"] = module
-    spec.loader.exec_module(module)
-    return module
-
-
 @pytest.mark.skipif(not MODEL.is_dir(), reason=f"{MODEL.name} is not shipped")
 def test_terminations_match_the_page_and_the_clip_bounds_what_is_kept():
-    script = load_script()
+    script = load_script("termination_scale")
     row = script.scale_row(MODEL, script.EPISODES)
     data = ROOT / "docs" / "data" / "rl_benchmark" / "bearing-hard.csv"
     rows = [
@@ -46,11 +35,11 @@ def test_terminations_match_the_page_and_the_clip_bounds_what_is_kept():
 
 
 def test_no_models_is_a_clear_error(tmp_path, capsys):
-    assert load_script().main(["--models", str(tmp_path / "*")]) == 2
+    assert load_script("termination_scale").main(["--models", str(tmp_path / "*")]) == 2
     assert "error: no model directory" in capsys.readouterr().err
 
 
 @pytest.mark.skipif(not MODEL.is_dir(), reason=f"{MODEL.name} is not shipped")
 def test_no_episodes_is_a_clear_error(capsys):
-    assert load_script().main(["--models", str(MODEL), "--episodes", "0"]) == 2
+    assert load_script("termination_scale").main(["--models", str(MODEL), "--episodes", "0"]) == 2
     assert "error: --episodes must be at least 1, got 0" in capsys.readouterr().err
