@@ -39,7 +39,8 @@ HEADER = (
 
 def drift(model: Path) -> dict:
     """``model``'s episodes against its committed row (module docstring); ValueError if the
-    page's data has no row for it."""
+    page's data has no row for it or its episode seeds are not consecutive (the evaluator
+    plays seeds s_0, s_0 + 1, …)."""
     cfg = json.loads((model / RUN_JSON).read_text())["config"]
     table = DATA / f"{cfg['task']}-{cfg['conditions']}.csv"
     if not table.is_file():
@@ -48,11 +49,14 @@ def drift(model: Path) -> dict:
     if row is None or cfg["seed"] not in row.seeds:
         raise ValueError(f"{table} has no row for {model.name}")
     k = row.seeds.index(cfg["seed"])
+    seeds = row.episode_seeds
+    if seeds != tuple(range(seeds[0], seeds[0] + len(seeds))):
+        raise ValueError(f"{table}: episode seeds {seeds} are not consecutive")
     metrics = evaluate(
         cfg["task"],
         None,
-        episodes=len(row.episode_seeds),
-        seed=row.episode_seeds[0],
+        episodes=len(seeds),
+        seed=seeds[0],
         policy=str(model),
         conditions=cfg["conditions"],
         env_kwargs=dict(cfg["env_kwargs"]),

@@ -41,3 +41,25 @@ def test_no_model_directories_is_an_error(tmp_path, capsys):
         script.main(["--models", str(tmp_path / "none*")])
     assert exc.value.code == 2
     assert "error: no model directories" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(not MODEL.is_dir(), reason=f"{MODEL.name} is not shipped")
+def test_episode_seeds_that_are_not_consecutive_are_an_error(tmp_path, monkeypatch):
+    script = load_script("model_drift")
+    data = tmp_path / "data"
+    data.mkdir()
+    src = script.DATA / "distance-hard.csv"
+    lines = src.read_text().splitlines(keepends=True)
+    col = lines[0].split(",").index("episode_seed")
+    # shift the last episode's seed by 100 in every row
+    last = max(int(line.split(",")[col]) for line in lines[1:])
+    out = [lines[0]]
+    for line in lines[1:]:
+        cells = line.split(",")
+        if int(cells[col]) == last:
+            cells[col] = str(last + 100)
+        out.append(",".join(cells))
+    (data / "distance-hard.csv").write_text("".join(out))
+    monkeypatch.setattr(script, "DATA", data)
+    with pytest.raises(ValueError, match="not consecutive"):
+        script.drift(MODEL)
