@@ -10,8 +10,9 @@ Usage::
     python -m baselines.evaluate --task bearing --conditions saturated --policy runs/my-run
 
 **Main job** (no arguments): residual PPO on the distance task (random starts) under the
-"hard" benchmark condition, ``MAIN_TIMESTEPS`` agent-steps (about 4 minutes on an idle 2-core
-reference machine, measured single-threaded), then the saved policy and the baseline are
+"hard" benchmark condition, ``MAIN_TIMESTEPS`` agent-steps with each agent rewarded by its
+own share of the cost (``LOCAL_REWARD``; about 3 minutes on an idle 2-core reference machine,
+measured single-threaded, docs/training_speed.md), then the saved policy and the baseline are
 evaluated on the same ``EVAL_EPISODES`` seeded episodes; the comparison table is printed
 and written, with learning curves, into ``--out`` (default
 ``runs/<task>-<conditions>-<algo>-<mode>-seed<k>``). A fresh run refuses an ``--out`` that

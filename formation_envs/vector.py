@@ -6,8 +6,8 @@ stable-baselines3):
 
 * :class:`SharedPolicyVecEnv` — a stable-baselines3 ``VecEnv`` for parameter sharing: every
   (copy c, agent i) pair is one sub-environment, index ``k = c · N + i``, with one agent's local
-  observation and one agent's force as its spaces. All agents of a copy share its reward and its
-  episode end.
+  observation and one agent's force as its spaces. All agents of a copy share its reward (unless
+  ``local_reward`` mixes in each agent's own share of the cost) and its episode end.
 * :class:`FormationVectorEnv` — a ``gymnasium.vector.VectorEnv`` of the centralised view
   (:class:`~formation_envs.gym_env.FormationGymEnv`): joint observation ``(N · obs_size,)`` and
   joint action ``(N · d,)`` per copy.
@@ -44,6 +44,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from formation_envs.config import EnvConfig, make_config
+from formation_envs.cost_shares import CostShares, agent_rewards, check_local_weight
 from formation_envs.engine import (
     RESET_OPTIONS,
     Engine,
@@ -232,6 +233,10 @@ class _SharedPolicyVecEnv(_BatchedTask):
         backend: the engine's fused pass, ``"numpy"``, ``"numba"`` or ``"auto"`` (default
             ``$FORMATION_ENVS_BACKEND``, else ``"auto"``; :class:`~formation_envs.engine.Engine`);
             results do not depend on it.
+        local_reward: β ∈ [0, 1]; with β > 0 each agent's reward mixes in its own share of the
+            copy's per-step cost (:mod:`formation_envs.cost_shares`; the agents' rewards still
+            average to the shared reward, and ``"episode"`` returns stay the formation's).
+            Default 0: every agent gets the shared reward.
         **env_kwargs: the task's keyword arguments (as for ``<task>_v0.parallel_env``).
     """
 
@@ -244,8 +249,10 @@ class _SharedPolicyVecEnv(_BatchedTask):
         num_envs: int | None = None,
         threads: int | None = None,
         backend: str | None = None,
+        local_reward: float = 0.0,
         **env_kwargs: Any,
     ) -> None:
+        self.local_reward = check_local_weight(local_reward)
         self._setup(
             task,
             _resolve_num_copies(num_copies, num_envs),
@@ -265,6 +272,9 @@ class _SharedPolicyVecEnv(_BatchedTask):
         self._episode_return = np.zeros(self.num_copies)
         self._episode_length = np.zeros(self.num_copies, dtype=np.int64)
         self._t_start = time.time()
+        self._shares = (
+            CostShares(cfg.formation, cfg.effort_weight) if self.local_reward > 0 else None
+        )
         if seed is not None:
             self.seed(seed)
 
@@ -322,6 +332,7 @@ class _SharedPolicyVecEnv(_BatchedTask):
                 f"got {actions.shape}"
             )
         res = self.engine.step(actions.reshape(self.num_copies, n, d))
+        rewards = self._agent_rewards(res)  # from the state before the resets below
         done = res.terminated | res.truncated
         obs = res.observations
         infos = self._info_dicts(res.infos)
@@ -346,8 +357,21 @@ class _SharedPolicyVecEnv(_BatchedTask):
             # terminal observations are copied out above; reset in the same step
             self.engine.reset(indices=np.array(finished, dtype=np.intp))
             obs = self.engine.last_obs  # a fresh array: the step's, with the new starts' rows
-        rewards = np.repeat(res.rewards, n)
         return obs.reshape(self.num_envs, -1), rewards, np.repeat(done, n), infos
+
+    def _agent_rewards(self, res) -> Array:
+        """Sub-env rewards (B · N,): the copy's team reward, or with ``local_reward`` β > 0
+        each agent's share (:mod:`formation_envs.cost_shares`)."""
+        if self._shares is None:
+            return np.repeat(res.rewards, self.n_agents)
+        eng, sim = self.engine, self.engine.sim
+        terms = self._shares.terms(
+            sim.q, sim.qdot, sim.masses, sim.target_velocity, eng.applied_force
+        )
+        cost = res.infos["hamiltonian"] + self.config.effort_weight * res.infos["control_effort"]
+        with np.errstate(invalid="ignore", over="ignore"):
+            per_agent = agent_rewards(res.rewards, -self.config.dt * cost, terms, self.local_reward)
+        return per_agent.reshape(-1)
 
     def _info_dicts(self, info: dict[str, Array]) -> list[dict[str, Any]]:
         """Per sub-environment info dicts: copy c's engine infos for each of its agents."""

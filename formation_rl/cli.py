@@ -20,6 +20,7 @@ from formation_rl.algorithms import ALGOS
 from formation_rl.config import (
     CURVE_EPISODES,
     EVAL_EPISODES,
+    LOCAL_REWARD,
     MAIN_ALGO,
     MAIN_CONDITIONS,
     MAIN_TASK,
@@ -46,6 +47,7 @@ CONFIG_FLAGS: tuple[tuple[str, str, Any], ...] = (
     ("--tank-capacity", "tank_capacity", None),
     ("--tank-initial", "tank_initial", None),
     ("--reward-clip", "reward_clip", None),
+    ("--local-reward", "local_reward", None),
     ("--preset", "preset", None),
     ("--checkpoint-every", "checkpoint_every", None),
     ("--eval-episodes", "eval_episodes", EVAL_EPISODES),
@@ -58,7 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="python train.py",
         description="Train residual/pure RL formation controllers (stable-baselines3: "
         f"{', '.join(a.upper() for a in ALGOS)}); with no arguments, the main job (residual "
-        "PPO, distance task, 'hard' conditions, ~4 min on an idle 2-core CPU).",
+        "PPO, distance task, 'hard' conditions, ~3 min on an idle 2-core CPU).",
     )
     p.add_argument("--task", default=None, help=f"task name (default: {MAIN_TASK})")
     p.add_argument(
@@ -80,7 +82,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--timesteps",
         type=int,
         default=None,
-        help=f"total agent-steps (default {MAIN_TIMESTEPS}: ≈ 4 min); with --resume, a new "
+        help=f"total agent-steps (default {MAIN_TIMESTEPS}: ≈ 3 min); with --resume, a new "
         "total above the run's current count",
     )
     p.add_argument("--seed", type=int, default=None, help="seed k (default: 0)")
@@ -152,6 +154,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="VecNormalize's bound on a normalised reward |r/σ_R| (default: SB3's "
         f"{REWARD_CLIP:g}); it also bounds a collision's rest-of-horizon charge as the learner "
         "sees it (scripts/termination_scale.py)",
+    )
+    p.add_argument(
+        "--local-reward",
+        type=float,
+        default=None,
+        help="β in [0, 1]: each agent's training reward mixes in its own share of the cost "
+        "(formation_envs.cost_shares; evaluation stays on the team cost); default "
+        f"{LOCAL_REWARD:g}, 0 with --centralised; 0 is the shared reward",
     )
     p.add_argument("--preset", default=None, help="env preset (default: random starts)")
     p.add_argument(

@@ -11,12 +11,13 @@ from __future__ import annotations
 from dataclasses import dataclass, field, fields
 from typing import Any
 
+from formation_envs.cost_shares import check_local_weight
 from formation_rl.action_maps import MODES, make_action_map
 from formation_rl.algorithms import ALGOS, check_hparams, resolve_hparams
 
-#: Default budget of the main job (agent-steps): ≈ 4 min single-threaded on the idle 2-core
+#: Default budget of the main job (agent-steps): ≈ 3 min single-threaded on the idle 2-core
 #: machine (measured end to end: docs/training_speed.md, "The main job's budget").
-MAIN_TIMESTEPS = 5_000_000
+MAIN_TIMESTEPS = 3_000_000
 MAIN_TASK = "distance"
 MAIN_CONDITIONS = "hard"
 MAIN_ALGO = "ppo"
@@ -35,6 +36,11 @@ ENV_SEED_STRIDE = 1000
 #: bounds the rest-of-horizon charge of a terminated episode as the learner sees it
 #: (scripts/termination_scale.py, docs/rl_benchmark.md); --reward-clip changes it.
 REWARD_CLIP = 10.0
+#: Weight β of each agent's own share of the cost in its training reward (parameter sharing;
+#: formation_envs.cost_shares, docs/theory.md §10). 0.5 learns faster than the shared reward on
+#: distance and as well on bearing (docs/training_speed.md, "Per-agent rewards"); runs saved
+#: before it existed used the shared reward, β = 0 (TrainConfig.from_dict).
+LOCAL_REWARD = 0.5
 
 
 @dataclass
@@ -55,6 +61,7 @@ class TrainConfig:
     tank_capacity: float | None = None
     tank_initial: float | None = None
     reward_clip: float | None = None  # None: REWARD_CLIP
+    local_reward: float | None = None  # β (formation_envs.cost_shares); None: LOCAL_REWARD
     preset: str | None = None
     checkpoint_every: int | None = None
     eval_episodes: int = EVAL_EPISODES
@@ -98,6 +105,17 @@ class TrainConfig:
         ):
             raise ValueError(
                 f"--reward-clip must be a positive finite number, got {self.reward_clip!r}"
+            )
+        if self.local_reward is None:  # the default: per-agent shares where there are agents
+            self.local_reward = 0.0 if self.centralised else LOCAL_REWARD
+        try:
+            self.local_reward = check_local_weight(self.local_reward)
+        except ValueError as exc:
+            raise ValueError(f"--local-reward: {exc}") from None
+        if self.local_reward > 0 and self.centralised:
+            raise ValueError(
+                "--local-reward splits the reward among the agents of the parameter-sharing "
+                "env; the centralised learner has one reward: drop --centralised"
             )
         if self.stagger and self.centralised:
             raise ValueError(
@@ -172,5 +190,7 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
+        """A saved configuration (``run.json["config"]``); one saved before ``local_reward``
+        existed was trained on the shared reward (β = 0)."""
         names = {f.name for f in fields(cls)}
-        return cls(**{k: v for k, v in d.items() if k in names})
+        return cls(**{"local_reward": 0.0, **{k: v for k, v in d.items() if k in names}})

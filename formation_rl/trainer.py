@@ -5,9 +5,11 @@ trained on :class:`~formation_envs.vector.SharedPolicyVecEnv` (``n_envs`` format
 N agents sub-environments; every SB3 *timestep* is one agent's transition), with the action map
 as :class:`~formation_rl.wrappers.ResidualVecEnv`. Centralised: one policy on the joint
 observation/action of the ``gymnasium.make`` view (``n_envs`` envs in a ``DummyVecEnv``; a
-timestep is one joint transition). Both: ``VecMonitor`` (episode statistics from the raw reward)
-inside ``VecNormalize`` (observation and reward normalisation, saved with the model; evaluation
-uses the saved statistics with ``training=False``).
+timestep is one joint transition). Episode statistics of the raw reward: the shared env's own
+``"episode"`` info, once per formation episode with the formation's return (so also with
+per-agent rewards, ``--local-reward``); the centralised route's ``VecMonitor``. Both inside
+``VecNormalize`` (observation and reward normalisation, saved with the model; evaluation uses
+the saved statistics with ``training=False``).
 
 **Seeding.** Seed k seeds torch/numpy/SB3 with k and formation copy c with
 ``ENV_SEED_STRIDE · k + c``; two runs with the same arguments give identical parameters
@@ -59,7 +61,8 @@ def gym_id(task: str) -> str:
 
 
 def make_base_env(cfg: TrainConfig):
-    """The learner-facing VecEnv before normalisation: action map + VecMonitor."""
+    """The learner-facing VecEnv before normalisation: the action map (and, centralised, a
+    ``VecMonitor``; the shared env reports its formation episodes itself)."""
     from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
 
     from formation_envs.vector import SharedPolicyVecEnv
@@ -75,19 +78,17 @@ def make_base_env(cfg: TrainConfig):
                 gym.make(gym_id(cfg.task), **kw), cfg.mode, cfg.residual_scale, cfg.augment, *tank
             )
 
-        venv = DummyVecEnv([make_one for _ in range(cfg.n_envs)])
-    else:
-        from formation_rl.stagger import StaggeredStarts
+        return VecMonitor(DummyVecEnv([make_one for _ in range(cfg.n_envs)]))
+    from formation_rl.stagger import StaggeredStarts
 
-        shared = SharedPolicyVecEnv(cfg.task, cfg.n_envs, **kw)
-        venv = ResidualVecEnv(
-            StaggeredStarts(shared) if cfg.stagger else shared,
-            cfg.mode,
-            cfg.residual_scale,
-            cfg.augment,
-            *tank,
-        )
-    return VecMonitor(venv)
+    shared = SharedPolicyVecEnv(cfg.task, cfg.n_envs, local_reward=cfg.local_reward, **kw)
+    return ResidualVecEnv(
+        StaggeredStarts(shared) if cfg.stagger else shared,
+        cfg.mode,
+        cfg.residual_scale,
+        cfg.augment,
+        *tank,
+    )
 
 
 def action_map_of(venv):
@@ -104,7 +105,7 @@ def action_map_of(venv):
 
 
 def make_train_env(cfg: TrainConfig):
-    """VecNormalize(VecMonitor(action map(env))) (module docstring)."""
+    """VecNormalize(action map(env)) (module docstring)."""
     from stable_baselines3.common.vec_env import VecNormalize
 
     gamma = {**get_algorithm(cfg.algo).defaults, **cfg.hparams}["gamma"]

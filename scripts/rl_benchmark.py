@@ -65,6 +65,10 @@ DEFAULT_MODES = ["residual", "passive", "pure"]
 BENCHMARK_TIMESTEPS = 10_000_000
 #: Evaluation episodes per policy, the same seeds EVAL_SEED + j for all (setup_text: why).
 BENCHMARK_EPISODES = 32
+#: The training reward of every run: the formation's shared reward (β = 0). The 90 runs of
+#: docs/rl_benchmark.md were trained on it before train.py's default became per-agent shares
+#: (formation_rl.config.LOCAL_REWARD); keeping it keeps them reusable and comparable.
+BENCHMARK_LOCAL_REWARD = 0.0
 
 #: The repository root (the page's default home, whatever the working directory).
 ROOT = Path(__file__).resolve().parents[1]
@@ -115,6 +119,7 @@ def ensure_trained(cfg: TrainConfig, out: Path, reuse: bool) -> dict[str, Any]:
 def train_args(args: argparse.Namespace) -> list[str]:
     """The ``train.py`` flags every run of the sweep shares."""
     base = ["--algo", args.algo, "--timesteps", str(args.timesteps), "--n-envs", str(args.n_envs)]
+    base += ["--local-reward", f"{BENCHMARK_LOCAL_REWARD:g}"]
     for item in args.hp:
         base += ["--hp", item]
     if args.max_steps is not None:
@@ -303,7 +308,8 @@ def setup_text(args: argparse.Namespace) -> str:
 policy on each agent's local observation), {args.timesteps:,} agent-steps per run, seeds
 {", ".join(map(str, args.seeds))} for each of the modes {", ".join(args.modes)}, {args.n_envs}
 formation copies per run. Hyperparameters: `{hp}`, policy `{policy_kw}` (formation_rl.algorithms
-defaults and `--hp`); VecNormalize on observations and rewards. Action maps
+defaults and `--hp`); VecNormalize on observations and rewards; every agent trained on the
+formation's shared reward (`--local-reward {BENCHMARK_LOCAL_REWARD:g}`). Action maps
 (formation_rl/action_maps.py): residual u = clip(u^base + σ_res·a, ±ū); passive: the same
 through per-agent energy tanks (docs/theory.md §8); pure u = ū_act·a.
 

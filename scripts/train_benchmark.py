@@ -19,7 +19,7 @@ Phases: env step (``SharedPolicyVecEnv.step_wait``/``reset``), baseline
 ``predict_values`` during collection), buffer (``RolloutBuffer.add`` and
 ``compute_returns_and_advantage``), update (``PPO.train``), evaluation (curve points, the env
 fingerprint, the final comparison), checkpoints, plots, and "other" (the rest: SB3's
-collection loop, ``VecNormalize``, ``VecMonitor``, callbacks, model construction).
+collection loop, ``VecNormalize``, callbacks, model construction).
 
 Run:  python scripts/train_benchmark.py [--timesteps 256000] [--n-envs B] [--hp KEY=VALUE]
 """

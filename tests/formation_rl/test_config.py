@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import asdict
+
 import pytest
 
 from formation_envs.config import make_config
@@ -44,6 +46,10 @@ def test_hyperparameters_use_the_env_episode_and_agents():
         ({"reward_clip": 0.0}, "--reward-clip must be a positive finite number"),
         ({"reward_clip": float("inf")}, "--reward-clip must be a positive finite number"),
         ({"reward_clip": "10"}, "--reward-clip must be a positive finite number"),
+        ({"local_reward": 1.5}, "--local-reward: local_reward must be a number in \\[0, 1\\]"),
+        ({"local_reward": float("nan")}, "--local-reward: local_reward must be a number"),
+        ({"local_reward": True}, "--local-reward: local_reward must be a number"),
+        ({"local_reward": 0.5, "centralised": True}, "--local-reward splits the reward"),
     ],
 )
 def test_bad_values_name_the_argument(kw, match):
@@ -61,3 +67,17 @@ def test_reward_clip_reaches_vecnormalize_and_old_runs_keep_theirs():
     assert (default.clip_reward, wide.clip_reward) == (REWARD_CLIP, 1000.0)
     default.close()
     wide.close()
+
+
+def test_local_reward_reaches_the_shared_env_and_old_runs_keep_the_team_reward():
+    from formation_rl import trainer
+    from formation_rl.config import LOCAL_REWARD
+
+    assert TrainConfig().local_reward == LOCAL_REWARD > 0
+    assert TrainConfig(centralised=True).local_reward == 0.0  # one reward: nothing to split
+    assert TrainConfig.from_dict({"task": "bearing"}).local_reward == 0.0  # an old run.json
+    saved = TrainConfig(local_reward=0.25)
+    assert TrainConfig.from_dict(asdict(saved)) == saved
+    venv = trainer.make_train_env(TrainConfig(task="bearing", n_envs=1, local_reward=0.5))
+    assert venv.unwrapped.local_reward == 0.5
+    venv.close()

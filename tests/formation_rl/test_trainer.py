@@ -232,3 +232,21 @@ def test_every_copy_gets_a_distinct_seeded_start(centralised):
         single = FormationParallelEnv("bearing", conditions="hard")
         single.reset(seed=ENV_SEED_STRIDE * 2 + c)
         np.testing.assert_array_equal(single.positions, q[c])
+
+
+def test_logged_episodes_are_the_formations_also_with_per_agent_rewards():
+    cfg = TrainConfig(task="distance", n_envs=2, local_reward=0.5, env_kwargs={"max_steps": 10})
+    venv = trainer.make_base_env(cfg)
+    venv.seed(0)
+    venv.reset()
+    n = venv.unwrapped.n_agents
+    team = agent0 = 0.0
+    for _ in range(10):
+        venv.step_async(np.zeros((venv.num_envs, 2), dtype=np.float32))
+        _, rewards, dones, infos = venv.step_wait()
+        team += rewards[:n].mean()
+        agent0 += rewards[0]
+    assert dones.all() and abs(agent0 - team) > 1e-6 * abs(team)  # the agents' rewards differ
+    assert np.isclose(infos[0]["episode"]["r"], team, rtol=1e-12)  # the formation's return
+    assert all("episode" not in infos[k] for k in range(1, n))  # one entry per formation
+    venv.close()
