@@ -359,6 +359,13 @@ class _SharedPolicyVecEnv(_BatchedTask):
             obs = self.engine.last_obs  # a fresh array: the step's, with the new starts' rows
         return obs.reshape(self.num_envs, -1), rewards, np.repeat(done, n), infos
 
+    def continue_episodes(self, returns: Array, lengths: Array) -> None:
+        """Episodes in progress that were stepped on :attr:`engine` directly (e.g. the warm-up of
+        ``formation_rl.stagger``): their return and length so far, (B,) each, so that the
+        ``"episode"`` info at their end covers the whole episode."""
+        self._episode_return = np.array(returns, dtype=float).reshape(self.num_copies)
+        self._episode_length = np.array(lengths, dtype=np.int64).reshape(self.num_copies)
+
     def _agent_rewards(self, res) -> Array:
         """Sub-env rewards (B · N,): the copy's team reward, or with ``local_reward`` β > 0
         each agent's share (:mod:`formation_envs.cost_shares`)."""

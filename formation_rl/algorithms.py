@@ -18,15 +18,18 @@ from typing import Any
 NET_ARCH = [64, 64]
 
 
-def _one_episode_rollout(hp: dict[str, Any], max_steps: int, per_step: int, timesteps: int) -> None:
-    """PPO's ``None`` defaults: n_steps = one episode (max_steps) per sub-env and rollout (copies
-    start together, so a shorter rollout would show each update only one phase of the
-    episodes), but no longer than the budget needs (a run of ``timesteps`` < max_steps · per_step
-    collects ⌈timesteps / per_step⌉ steps per sub-env, not a whole episode); batch_size = a tenth
-    of a rollout (n_steps · per_step), at least 64 and at most the rollout, raised to the next
-    divisor of the rollout."""
+def _rollout_defaults(
+    hp: dict[str, Any], rollout_steps: int, per_step: int, timesteps: int
+) -> None:
+    """PPO's ``None`` defaults: n_steps = ``rollout_steps`` per sub-env and rollout (one episode
+    T when the copies start together, as a shorter rollout would show each update only one
+    phase of the episodes; fewer with staggered copies, TrainConfig.rollout_steps), but no
+    longer than the budget needs (a run of ``timesteps`` < rollout_steps · per_step collects
+    ⌈timesteps / per_step⌉ steps per sub-env); batch_size = a tenth of a rollout
+    (n_steps · per_step), at least 64 and at most the rollout, raised to the next divisor of the
+    rollout."""
     if hp["n_steps"] is None:
-        hp["n_steps"] = max(2, min(int(max_steps), -(-int(timesteps) // int(per_step))))
+        hp["n_steps"] = max(2, min(int(rollout_steps), -(-int(timesteps) // int(per_step))))
     if hp["batch_size"] is None:
         rollout = hp["n_steps"] * per_step
         batch = min(rollout, max(64, rollout // 10))
@@ -44,8 +47,8 @@ class Algorithm:
         defaults: default hyperparameters (the accepted ``--hp`` keys besides the policy's).
         policy_kwargs: default policy kwargs (also overridable with ``--hp``).
         off_policy: has a replay buffer (saved with checkpoints, capped at the budget).
-        fill_defaults: resolves ``None`` defaults from (hp, max_steps, transitions per step,
-            budget in transitions).
+        fill_defaults: resolves ``None`` defaults from (hp, steps per sub-env and rollout,
+            transitions per step, budget in transitions).
     """
 
     sb3_class: str
@@ -75,7 +78,7 @@ ALGORITHMS: dict[str, Algorithm] = {
     "ppo": Algorithm(
         sb3_class="PPO",
         defaults={
-            "n_steps": None,  # None → one episode per sub-env and rollout (_one_episode_rollout)
+            "n_steps": None,  # None → TrainConfig.rollout_steps per sub-env (_rollout_defaults)
             "batch_size": None,  # None → a tenth of a rollout (n_steps · n_envs · N)
             "n_epochs": 5,
             "learning_rate": 3e-4,
@@ -87,7 +90,7 @@ ALGORITHMS: dict[str, Algorithm] = {
         },
         policy_kwargs={"net_arch": NET_ARCH, "log_std_init": -1.0},
         off_policy=False,
-        fill_defaults=_one_episode_rollout,
+        fill_defaults=_rollout_defaults,
     ),
     "sac": Algorithm(
         sb3_class="SAC",
@@ -208,14 +211,14 @@ def algo_class(name: str):
 
 
 def resolve_hparams(
-    algo: str, hparams: dict[str, Any], *, max_steps: int, per_step: int, timesteps: int
+    algo: str, hparams: dict[str, Any], *, rollout_steps: int, per_step: int, timesteps: int
 ) -> tuple[dict[str, Any], dict[str, Any]]:
     """The effective (algorithm kwargs, policy kwargs): the entry's defaults updated by
     ``hparams``, ``None`` defaults resolved, an off-policy buffer capped at ``timesteps``."""
     entry = get_algorithm(algo)
     hp = {**entry.defaults, **hparams}
     if entry.fill_defaults is not None:
-        entry.fill_defaults(hp, max_steps, per_step, timesteps)
+        entry.fill_defaults(hp, rollout_steps, per_step, timesteps)
     policy_kwargs = {k: hp.pop(k, v) for k, v in entry.policy_kwargs.items()}
     if entry.off_policy:
         hp["buffer_size"] = min(int(hp["buffer_size"]), timesteps)

@@ -26,7 +26,9 @@ from formation_rl.config import (
     MAIN_TASK,
     MAIN_TIMESTEPS,
     N_ENVS,
+    N_ENVS_CENTRALISED,
     REWARD_CLIP,
+    ROLLOUT_COPIES,
     TrainConfig,
 )
 from formation_rl.runs import default_run_dir, read_run
@@ -39,10 +41,10 @@ CONFIG_FLAGS: tuple[tuple[str, str, Any], ...] = (
     ("--algo", "algo", MAIN_ALGO),
     ("--mode", "mode", "residual"),
     ("--seed", "seed", 0),
-    ("--n-envs", "n_envs", N_ENVS),
+    ("--n-envs", "n_envs", None),
     ("--centralised", "centralised", False),
     ("--augment", "augment", False),
-    ("--stagger", "stagger", False),
+    ("--stagger", "stagger", None),
     ("--residual-scale", "residual_scale", None),
     ("--tank-capacity", "tank_capacity", None),
     ("--tank-initial", "tank_initial", None),
@@ -90,7 +92,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--n-envs",
         type=int,
         default=None,
-        help=f"formation copies stepped together (default: {N_ENVS})",
+        help=f"formation copies stepped together (default: {N_ENVS}; {N_ENVS_CENTRALISED} with "
+        "--centralised)",
     )
     p.add_argument(
         "--out",
@@ -124,10 +127,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--stagger",
-        action="store_true",
+        action=argparse.BooleanOptionalAction,
         default=None,
-        help="start the formation copies at spread episode phases (formation_rl.stagger), for "
-        "rollouts shorter than an episode, e.g. --n-envs 32 --hp n_steps=100",
+        help="start the formation copies at spread episode phases (formation_rl.stagger), so "
+        f"that PPO's rollout can be shorter than an episode ({ROLLOUT_COPIES} episodes' worth "
+        "of steps over all copies); default on with parameter sharing, --no-stagger: copies "
+        "start together and a rollout is one episode per copy",
     )
     p.add_argument(
         "--residual-scale",

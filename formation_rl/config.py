@@ -25,8 +25,15 @@ MAIN_ALGO = "ppo"
 EVAL_EPISODES = 20
 CURVE_EPISODES = 10
 EVAL_SEED = 1_000_000
-#: Formation copies stepped together (--n-envs).
-N_ENVS = 8
+#: Formation copies stepped together (--n-envs) with parameter sharing, their episode phases
+#: spread (--stagger, formation_rl.stagger) so that a rollout of ROLLOUT_COPIES episodes' worth
+#: of steps (n_steps = ROLLOUT_COPIES · T / N_ENVS per copy) still shows every phase: as many
+#: samples and PPO iterations as ROLLOUT_COPIES copies with whole-episode rollouts, at about
+#: twice the rate (docs/training_speed.md, "Staggered copies and per-agent rewards").
+N_ENVS = 32
+ROLLOUT_COPIES = 8
+#: Copies of the centralised route (whole-episode rollouts; its envs cannot be staggered).
+N_ENVS_CENTRALISED = ROLLOUT_COPIES
 #: torch threads of training (set deliberately: on the shared 2-core machine two threads made
 #: one PPO update 6–8× slower than one, docs/training_speed.md).
 TORCH_THREADS = 1
@@ -53,10 +60,10 @@ class TrainConfig:
     mode: str = "residual"
     timesteps: int = MAIN_TIMESTEPS
     seed: int = 0
-    n_envs: int = N_ENVS
+    n_envs: int | None = None  # None: N_ENVS, or N_ENVS_CENTRALISED with centralised
     centralised: bool = False
     augment: bool = False
-    stagger: bool = False
+    stagger: bool | None = None  # None: True with parameter sharing
     residual_scale: float | None = None
     tank_capacity: float | None = None
     tank_initial: float | None = None
@@ -84,6 +91,10 @@ class TrainConfig:
             raise ValueError(f"--algo must be one of {ALGOS}, got {self.algo!r}")
         if self.mode not in MODES:
             raise ValueError(f"--mode must be one of {MODES}, got {self.mode!r}")
+        if self.n_envs is None:
+            self.n_envs = N_ENVS_CENTRALISED if self.centralised else N_ENVS
+        if self.stagger is None:
+            self.stagger = not self.centralised
         for name in ("timesteps", "n_envs", "eval_episodes", "curve_episodes"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
@@ -183,14 +194,22 @@ class TrainConfig:
         return resolve_hparams(
             self.algo,
             self.hparams,
-            max_steps=int(env.max_steps),
+            rollout_steps=self.rollout_steps(int(env.max_steps)),
             per_step=per_step,
             timesteps=self.timesteps,
         )
 
+    def rollout_steps(self, horizon: int) -> int:
+        """PPO's default n_steps before the budget cap: one episode T per copy, or with
+        staggered copies ⌈ROLLOUT_COPIES · T / n_envs⌉ (at most T, at least 2)."""
+        if not self.stagger:
+            return horizon
+        return max(2, min(horizon, -(-ROLLOUT_COPIES * horizon // self.n_envs)))
+
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
-        """A saved configuration (``run.json["config"]``); one saved before ``local_reward``
-        existed was trained on the shared reward (β = 0)."""
+        """A saved configuration (``run.json["config"]``); one saved before ``local_reward`` or
+        ``stagger`` existed was trained on the shared reward (β = 0), without staggering."""
         names = {f.name for f in fields(cls)}
-        return cls(**{"local_reward": 0.0, **{k: v for k, v in d.items() if k in names}})
+        legacy = {"local_reward": 0.0, "stagger": False}
+        return cls(**{**legacy, **{k: v for k, v in d.items() if k in names}})

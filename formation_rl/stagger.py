@@ -48,12 +48,17 @@ class StaggeredStarts(_VecEnvWrapper):  # type: ignore[misc, valid-type]
         venv.reset()
         engine, horizon = venv.engine, int(venv.config.max_steps)
         obs = np.asarray(engine.last_obs, dtype=float)
+        returns = np.zeros(venv.num_copies)  # of the episodes in progress
         for t in range(horizon):
             res = engine.step(self.controller.batch(obs))
+            returns += res.rewards
             cut = res.terminated | res.truncated | (horizon - self.phases == t + 1)
             if cut.any():
                 engine.reset(indices=np.flatnonzero(cut))
+                returns[cut] = 0.0
             obs = np.asarray(engine.last_obs, dtype=float)
+        # the episodes in progress are reported whole when they end (length T, their full cost)
+        venv.continue_episodes(returns, engine.steps.copy())
         return engine.last_obs.reshape(venv.num_envs, -1)
 
     def step_wait(self):

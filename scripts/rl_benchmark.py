@@ -65,9 +65,10 @@ DEFAULT_MODES = ["residual", "passive", "pure"]
 BENCHMARK_TIMESTEPS = 10_000_000
 #: Evaluation episodes per policy, the same seeds EVAL_SEED + j for all (setup_text: why).
 BENCHMARK_EPISODES = 32
-#: The training reward of every run: the formation's shared reward (β = 0). The 90 runs of
-#: docs/rl_benchmark.md were trained on it before train.py's default became per-agent shares
-#: (formation_rl.config.LOCAL_REWARD); keeping it keeps them reusable and comparable.
+#: The training reward of every run: the formation's shared reward (β = 0), and copies that
+#: start together (--no-stagger, 8 copies, one episode per copy and rollout). The 90 runs of
+#: docs/rl_benchmark.md were trained so before train.py's defaults became per-agent shares and
+#: 32 staggered copies (formation_rl.config); keeping them keeps the runs reusable.
 BENCHMARK_LOCAL_REWARD = 0.0
 
 #: The repository root (the page's default home, whatever the working directory).
@@ -119,7 +120,7 @@ def ensure_trained(cfg: TrainConfig, out: Path, reuse: bool) -> dict[str, Any]:
 def train_args(args: argparse.Namespace) -> list[str]:
     """The ``train.py`` flags every run of the sweep shares."""
     base = ["--algo", args.algo, "--timesteps", str(args.timesteps), "--n-envs", str(args.n_envs)]
-    base += ["--local-reward", f"{BENCHMARK_LOCAL_REWARD:g}"]
+    base += ["--local-reward", f"{BENCHMARK_LOCAL_REWARD:g}", "--no-stagger"]
     for item in args.hp:
         base += ["--hp", item]
     if args.max_steps is not None:
@@ -293,23 +294,14 @@ def evaluate_command(args: argparse.Namespace) -> str:
 
 def setup_text(args: argparse.Namespace) -> str:
     """The page's budget and protocol paragraph."""
-    hp, policy_kw = cli.config_from_args(
-        cli.parse_args(
-            [
-                "--algo",
-                args.algo,
-                "--timesteps",
-                str(args.timesteps),
-                *[x for item in args.hp for x in ("--hp", item)],
-            ]
-        )
-    ).hyperparameters()
+    hp, policy_kw = cli.config_from_args(cli.parse_args(train_args(args))).hyperparameters()
     return f"""**Budget.** Algorithm {args.algo.upper()} (stable-baselines3), parameter sharing (one
 policy on each agent's local observation), {args.timesteps:,} agent-steps per run, seeds
 {", ".join(map(str, args.seeds))} for each of the modes {", ".join(args.modes)}, {args.n_envs}
 formation copies per run. Hyperparameters: `{hp}`, policy `{policy_kw}` (formation_rl.algorithms
 defaults and `--hp`); VecNormalize on observations and rewards; every agent trained on the
-formation's shared reward (`--local-reward {BENCHMARK_LOCAL_REWARD:g}`). Action maps
+formation's shared reward, copies starting together (`--local-reward {BENCHMARK_LOCAL_REWARD:g}
+--no-stagger`). Action maps
 (formation_rl/action_maps.py): residual u = clip(u^base + σ_res·a, ±ū); passive: the same
 through per-agent energy tanks (docs/theory.md §8); pure u = ū_act·a.
 

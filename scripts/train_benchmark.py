@@ -174,10 +174,13 @@ def report(res: dict[str, Any], cartpole: float, imports: float | None, small: f
     hp = info["hyperparameters"]
     learn = total - sec.get("evaluation", 0.0) - sec.get("plots", 0.0)
     rate_learn, rate_total = steps / learn, steps / total
-    from formation_rl.config import N_ENVS
+    from formation_rl.config import LOCAL_REWARD, N_ENVS
 
     cfg = info["config"]
     changed = [f"--n-envs {cfg['n_envs']}"] if cfg["n_envs"] != N_ENVS else []
+    changed += [] if cfg["stagger"] else ["--no-stagger"]
+    if cfg["local_reward"] != LOCAL_REWARD:
+        changed.append(f"--local-reward {cfg['local_reward']:g}")
     changed += [f"--hp {k}={v}" for k, v in cfg["hparams"].items()]
     lines = [
         f"residual PPO, train.py defaults{' but ' + ' '.join(changed) if changed else ''}, "
@@ -225,6 +228,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "--hp", action="append", default=[], metavar="KEY=VALUE", help="as train.py --hp"
     )
     p.add_argument("--n-envs", type=int, default=None, help="as train.py (default: its own)")
+    p.add_argument(
+        "--stagger", action=argparse.BooleanOptionalAction, default=None, help="as train.py"
+    )
+    p.add_argument("--local-reward", type=float, default=None, help="as train.py")
     p.add_argument("--max-steps", type=int, default=None, help="episode length (smoke tests)")
     p.add_argument("--eval-episodes", type=int, default=None, help="as train.py")
     args = p.parse_args(argv)
@@ -234,8 +241,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     from formation_rl.config import TrainConfig
 
     config: dict[str, Any] = {"timesteps": args.timesteps}
-    if args.n_envs is not None:
-        config["n_envs"] = args.n_envs
+    for key in ("n_envs", "stagger", "local_reward"):
+        if getattr(args, key) is not None:
+            config[key] = getattr(args, key)
     if args.eval_episodes is not None:
         config["eval_episodes"] = config["curve_episodes"] = args.eval_episodes
     if args.max_steps is not None:

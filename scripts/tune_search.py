@@ -208,6 +208,7 @@ def doc_block(res: dict[str, Any]) -> str:
         f"python train.py --task {b['task']} --conditions {b['conditions']} --mode residual "
         f"--local-reward {b.get('local_reward', 0.0):g} --timesteps {b['timesteps']} "
         f"--seed {b['seed']} --n-envs {b['n_envs']} "
+        f"{'--stagger' if b.get('stagger', False) else '--no-stagger'} "
         f"--checkpoint-every {b['checkpoint_every']} "
         f"--residual-scale {best['residual_scale']!r} "
         f"--hp learning_rate={best['learning_rate']!r} --hp n_steps={best['n_steps']} "

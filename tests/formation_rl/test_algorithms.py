@@ -58,19 +58,21 @@ def test_bad_hyperparameters_are_named(algo, hp, match):
 
 
 def test_resolution_fills_ppo_rollouts_and_caps_off_policy_buffers():
-    hp, pk = resolve_hparams("ppo", {}, max_steps=400, per_step=32, timesteps=10**6)
+    hp, pk = resolve_hparams("ppo", {}, rollout_steps=400, per_step=32, timesteps=10**6)
     assert hp["n_steps"] == 400 and hp["batch_size"] == 400 * 32 // 10
     assert pk == {"net_arch": [64, 64], "log_std_init": -1.0}
-    hp, _ = resolve_hparams("ppo", {"n_steps": 8}, max_steps=400, per_step=4, timesteps=10**6)
+    hp, _ = resolve_hparams("ppo", {"n_steps": 8}, rollout_steps=400, per_step=4, timesteps=10**6)
     assert hp["batch_size"] == 32  # at least 64, but at most the rollout (8 · 4)
-    hp, _ = resolve_hparams("ppo", {}, max_steps=400, per_step=32, timesteps=2048)
+    hp, _ = resolve_hparams("ppo", {}, rollout_steps=400, per_step=32, timesteps=2048)
     assert hp["n_steps"] == 64  # a small budget collects what it needs, not a whole episode
     assert hp["batch_size"] == 256  # the first divisor of 2048 at or above a tenth of it
-    hp, _ = resolve_hparams("ppo", {}, max_steps=400, per_step=32, timesteps=1)
+    hp, _ = resolve_hparams("ppo", {}, rollout_steps=400, per_step=32, timesteps=1)
     assert hp["n_steps"] == 2 and hp["batch_size"] == 64  # n_steps ≥ 2; one whole rollout
-    hp, pk = resolve_hparams("sac", {"net_arch": [32]}, max_steps=400, per_step=4, timesteps=1000)
+    hp, pk = resolve_hparams(
+        "sac", {"net_arch": [32]}, rollout_steps=400, per_step=4, timesteps=1000
+    )
     assert hp["buffer_size"] == 1000 and pk == {"net_arch": [32], "log_std_init": -3.0}
     assert "net_arch" not in hp
-    hp, pk = resolve_hparams("td3", {}, max_steps=400, per_step=4, timesteps=10**7)
+    hp, pk = resolve_hparams("td3", {}, rollout_steps=400, per_step=4, timesteps=10**7)
     assert hp["buffer_size"] == ALGORITHMS["td3"].defaults["buffer_size"]
     assert pk == {"net_arch": [64, 64]}

@@ -81,3 +81,20 @@ def test_local_reward_reaches_the_shared_env_and_old_runs_keep_the_team_reward()
     venv = trainer.make_train_env(TrainConfig(task="bearing", n_envs=1, local_reward=0.5))
     assert venv.unwrapped.local_reward == 0.5
     venv.close()
+
+
+def test_staggered_copies_keep_eight_episodes_worth_of_steps_per_rollout():
+    from formation_rl.config import N_ENVS, ROLLOUT_COPIES
+
+    env = make_config("distance", conditions="hard")
+    rollout = ROLLOUT_COPIES * env.max_steps * env.n_agents  # agent-steps per PPO rollout
+    hp, _ = TrainConfig().hyperparameters()
+    assert hp["n_steps"] * N_ENVS * env.n_agents == rollout and hp["n_steps"] < env.max_steps
+    assert hp["batch_size"] == rollout // 10
+    whole, _ = TrainConfig(stagger=False, n_envs=ROLLOUT_COPIES).hyperparameters()
+    assert (whole["n_steps"], whole["batch_size"]) == (env.max_steps, rollout // 10)
+    central = TrainConfig(centralised=True)
+    assert (central.n_envs, central.stagger) == (ROLLOUT_COPIES, False)
+    assert central.hyperparameters()[0]["n_steps"] == env.max_steps
+    few, _ = TrainConfig(n_envs=2).hyperparameters()  # fewer copies than ROLLOUT_COPIES
+    assert few["n_steps"] == env.max_steps  # never more than one episode per copy

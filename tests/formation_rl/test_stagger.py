@@ -43,10 +43,23 @@ def test_stagger_needs_the_shared_env():
         TrainConfig(stagger=True, centralised=True)
 
 
+def test_staggered_by_default_and_off_with_the_flag():
+    def cfg_of(*argv):
+        return config_from_args(build_parser().parse_args(list(argv)))
+
+    assert TrainConfig().stagger and cfg_of().stagger and cfg_of("--stagger").stagger
+    assert not cfg_of("--no-stagger").stagger
+    assert not TrainConfig(centralised=True).stagger  # one gym env per copy: nothing to spread
+    assert TrainConfig.from_dict({"task": "bearing"}).stagger is False  # an old run.json
+    venv = make_base_env(cfg_of("--no-stagger", "--n-envs", "2"))
+    assert not isinstance(venv.venv, StaggeredStarts)
+    venv.close()
+
+
 def test_flag_builds_a_staggered_train_env():
     args = build_parser().parse_args(["--stagger", "--n-envs", "2", "--max-steps", "16"])
     cfg = config_from_args(args)
-    assert cfg.stagger and not TrainConfig().stagger
+    assert cfg.stagger
     venv = make_base_env(cfg)
     venv.reset()
     chain = []
@@ -56,3 +69,22 @@ def test_flag_builds_a_staggered_train_env():
         v = v.venv
     assert "StaggeredStarts" in chain
     assert v.engine.steps.tolist() == [0, 8]
+
+
+def test_episodes_begun_in_the_warm_up_are_reported_whole():
+    cfg = config_from_args(build_parser().parse_args(["--n-envs", "4", "--max-steps", "16"]))
+    venv = make_base_env(cfg)  # staggered by default
+    venv.seed(0)
+    venv.reset()
+    n = venv.unwrapped.n_agents
+    lengths, returns = [], []
+    for _ in range(16):  # every copy ends exactly once: its phase is < 16
+        venv.step_async(np.zeros((venv.num_envs, 2), dtype=np.float32))
+        _, rewards, _, infos = venv.step_wait()
+        for k in range(0, venv.num_envs, n):
+            if "episode" in infos[k]:
+                lengths.append(infos[k]["episode"]["l"])
+                returns.append(infos[k]["episode"]["r"])
+    assert lengths == [16] * 4
+    assert all(r < 0 for r in returns)
+    venv.close()

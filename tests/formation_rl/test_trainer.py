@@ -219,7 +219,9 @@ def test_sac_stores_time_limits_as_timeouts(tmp_path):
 
 @pytest.mark.parametrize("centralised", [False, True])
 def test_every_copy_gets_a_distinct_seeded_start(centralised):
-    cfg = TrainConfig(task="bearing", conditions="hard", seed=2, n_envs=4, centralised=centralised)
+    cfg = TrainConfig(  # copies starting together: each at its seeded start
+        task="bearing", conditions="hard", seed=2, n_envs=4, centralised=centralised, stagger=False
+    )
     venv = trainer.make_train_env(cfg)
     trainer.seed_envs(venv, cfg, cfg.seed)
     venv.reset()
@@ -235,7 +237,9 @@ def test_every_copy_gets_a_distinct_seeded_start(centralised):
 
 
 def test_logged_episodes_are_the_formations_also_with_per_agent_rewards():
-    cfg = TrainConfig(task="distance", n_envs=2, local_reward=0.5, env_kwargs={"max_steps": 10})
+    cfg = TrainConfig(
+        task="distance", n_envs=2, local_reward=0.5, stagger=False, env_kwargs={"max_steps": 10}
+    )
     venv = trainer.make_base_env(cfg)
     venv.seed(0)
     venv.reset()
