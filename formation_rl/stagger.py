@@ -7,10 +7,11 @@ them once, at reset: every copy runs one episode length of baseline steps (the p
 controller u^base, clipped to ±ū), during which copy c of B is reset again at warm-up step
 T − ⌊c · T / B⌋ (and any episode that ends on its own is reset as usual). The learner then
 starts with copy c at step φ_c = ⌊c · T / B⌋ of its episode; episodes keep length T, so the
-phases stay spread. Under "hard", short rollouts over many copies (``--n-envs 32 --hp
-n_steps=100 --hp batch_size=1280``) trained about twice as fast as the defaults (one episode
-per rollout over 8 copies), learned as well on distance (3 seeds) and on bearing failed on one
-seed of three (docs/training_speed.md). Off by default.
+phases stay spread. Episodes begun in the warm-up are reported whole when they end (length T,
+their full return). On by default with parameter sharing (``--no-stagger`` turns it off): 32
+copies with rollouts of a quarter episode each train about 1.5× as fast as 8 copies with
+whole-episode rollouts, with the same samples per PPO iteration, and with per-agent rewards
+learn better on distance and about as well on bearing (docs/training_speed.md).
 """
 
 from __future__ import annotations
