@@ -36,6 +36,22 @@ def env_fingerprint(cfg: TrainConfig) -> list[float]:
     return [float(c.mean()), float(c.std())]
 
 
+def evaluate_on(policy: str, cfg: TrainConfig, episodes: int, seed: int = EVAL_SEED) -> list:
+    """``baselines.evaluate``'s episode metrics of ``policy`` (``"baseline"`` or a run
+    directory) on ``episodes`` seeded episodes of ``cfg``'s env (seeds seed, seed + 1, …)."""
+    from baselines.evaluate import evaluate
+
+    return evaluate(
+        cfg.task,
+        cfg.preset,
+        episodes=episodes,
+        seed=seed,
+        policy=policy,
+        conditions=cfg.conditions,
+        env_kwargs=dict(cfg.env_kwargs),
+    )
+
+
 def compare(
     run_dir: Path,
     cfg: TrainConfig,
@@ -44,22 +60,12 @@ def compare(
 ) -> tuple[list[dict], list[dict]]:
     """Metrics of the baseline and the saved run on the same seeded episodes (EVAL_SEED + j),
     via ``baselines.evaluate``: (Markdown cells rows, CSV summary rows)."""
-    from baselines.evaluate import evaluate
     from baselines.metrics import summarise, summary_cells
 
     policies = policies or {"baseline": "baseline", f"{cfg.algo} {cfg.mode}": str(run_dir)}
     rows, csv_rows = [], []
     for label, spec in policies.items():
-        ms = evaluate(
-            cfg.task,
-            cfg.preset,
-            episodes=episodes,
-            seed=EVAL_SEED,
-            policy=spec,
-            conditions=cfg.conditions,
-            env_kwargs=dict(cfg.env_kwargs),
-        )
-        s = summarise(ms)
+        s = summarise(evaluate_on(spec, cfg, episodes))
         rows.append({"policy": label, **summary_cells(s)})
         csv_rows.append({"policy": label, **s})
     return rows, csv_rows

@@ -22,9 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
-from baselines.evaluate import evaluate
 from baselines.statistics import iqm, relative_change
 from formation_rl.config import EVAL_SEED, TrainConfig
+from formation_rl.evaluation import evaluate_on
 from formation_rl.runs import RUN_JSON
 
 #: Episodes per policy: one batch of the evaluator, as in docs/rl_benchmark.md.
@@ -42,15 +42,7 @@ def run_config(run: Path) -> TrainConfig:
 
 def episodes_of(policy: str, cfg: TrainConfig, episodes: int, seed: int):
     """(episode costs, terminated) of ``policy`` on ``cfg``'s env, seeds seed … ."""
-    ms = evaluate(
-        cfg.task,
-        cfg.preset,
-        episodes=episodes,
-        seed=seed,
-        policy=policy,
-        conditions=cfg.conditions,
-        env_kwargs=dict(cfg.env_kwargs),
-    )
+    ms = evaluate_on(policy, cfg, episodes, seed)
     return np.array([m.cost for m in ms]), np.array([m.terminated for m in ms])
 
 
