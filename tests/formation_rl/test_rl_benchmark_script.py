@@ -172,3 +172,23 @@ def test_paths_that_are_files_are_refused(tmp_path, capsys):
             bench.main([flag, str(afile), "--doc", str(tmp_path / "p.md"), "--report-only"])
         assert f"{flag} {afile} is a file" in capsys.readouterr().err
     assert afile.read_text() == "x"
+
+
+def test_the_benchmarks_runs_keep_their_configuration_under_the_new_train_defaults():
+    """train.py's defaults moved (32 staggered copies, per-agent rewards); the sweep pins the
+    configuration its 90 runs were trained with, so every shipped model is still the run the
+    sweep would reuse, not one it would retrain."""
+    import json
+
+    from formation_rl.config import TrainConfig
+
+    models = sorted((SCRIPT.parents[1] / "models").glob("*-seed*"))
+    if not models:
+        pytest.skip("no shipped models")
+    bench = load_script()
+    base = bench.train_args(bench.parse_args([]))
+    for model in models:
+        saved = TrainConfig.from_dict(json.loads((model / "run.json").read_text())["config"])
+        assert (saved.local_reward, saved.stagger, saved.n_envs) == (0.0, False, 8), model.name
+        assert bench.run_config(base, saved.task, saved.conditions, saved.mode, saved.seed) == saved
+    assert TrainConfig().stagger and TrainConfig().local_reward > 0  # the defaults did move
