@@ -155,6 +155,7 @@ class StepResult:
     terminated: Array  # (B,) bool
     truncated: Array  # (B,) bool
     infos: dict[str, Array]  # INFO_KEYS -> (B,)
+    costs: Array  # (B,) c_k = H^cl + effort_weight · Σ_i |ũ_i|², before any termination charge
 
 
 class Engine:
@@ -365,7 +366,7 @@ class Engine:
         )
         self.last_obs = obs
         truncated = ~terminated & (self.steps >= cfg.max_steps)
-        return StepResult(obs, rewards, terminated, truncated, infos)
+        return StepResult(obs, rewards, terminated, truncated, infos, cost)
 
     def infos(self, effort: Array | None = None) -> dict[str, Array]:
         """The info quantities of every copy, each ``(B,)``.

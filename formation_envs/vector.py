@@ -375,9 +375,9 @@ class _SharedPolicyVecEnv(_BatchedTask):
         terms = self._shares.terms(
             sim.q, sim.qdot, sim.masses, sim.target_velocity, eng.applied_force
         )
-        cost = res.infos["hamiltonian"] + self.config.effort_weight * res.infos["control_effort"]
         with np.errstate(invalid="ignore", over="ignore"):
-            per_agent = agent_rewards(res.rewards, -self.config.dt * cost, terms, self.local_reward)
+            step_reward = -self.config.dt * res.costs
+            per_agent = agent_rewards(res.rewards, step_reward, terms, self.local_reward)
         return per_agent.reshape(-1)
 
     def _info_dicts(self, info: dict[str, Array]) -> list[dict[str, Any]]:

@@ -137,6 +137,31 @@ def read_episodes(path: Path) -> dict[str, PolicyEpisodes]:
     return out
 
 
+def replay_row(model: Path, data: Path) -> tuple[PolicyEpisodes, int, list[EpisodeMetrics]]:
+    """Replay a shipped model (``models/<task>-<conditions>-<mode>-seed<k>/``) on the episodes
+    of its committed row in ``data/<task>-<conditions>.csv``: (its policy's
+    :class:`PolicyEpisodes`, the index k of its seed there, the model's episode metrics in
+    episode-seed order). ValueError naming the file if the data or the row is missing, or the
+    row's episode seeds are not consecutive (the evaluator plays s_0, s_0 + 1, …)."""
+    import json
+
+    from formation_rl.config import TrainConfig
+    from formation_rl.evaluation import evaluate_on
+    from formation_rl.runs import RUN_JSON
+
+    cfg = TrainConfig.from_dict(json.loads((Path(model) / RUN_JSON).read_text())["config"])
+    table = Path(data) / f"{cfg.task}-{cfg.conditions}.csv"
+    if not table.is_file():
+        raise ValueError(f"{Path(model).name}: the page's data {table} is missing")
+    row = read_episodes(table).get(cfg.mode)
+    if row is None or cfg.seed not in row.seeds:
+        raise ValueError(f"{table} has no row for {Path(model).name}")
+    seeds = row.episode_seeds
+    if seeds != tuple(range(seeds[0], seeds[0] + len(seeds))):
+        raise ValueError(f"{table}: episode seeds {seeds} are not consecutive")
+    return row, row.seeds.index(cfg.seed), evaluate_on(str(model), cfg, len(seeds), seeds[0])
+
+
 # ============================================================================ one group
 @dataclass
 class Group:

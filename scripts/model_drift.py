@@ -19,13 +19,11 @@ from __future__ import annotations
 
 import argparse
 import glob
-import json
 import sys
 from pathlib import Path
 
 import numpy as np
 
-from baselines.evaluate import evaluate
 from formation_rl import report
 from formation_rl.runs import RUN_JSON
 
@@ -41,26 +39,7 @@ def drift(model: Path) -> dict:
     """``model``'s episodes against its committed row (module docstring); ValueError if the
     page's data has no row for it or its episode seeds are not consecutive (the evaluator
     plays seeds s_0, s_0 + 1, …)."""
-    cfg = json.loads((model / RUN_JSON).read_text())["config"]
-    table = DATA / f"{cfg['task']}-{cfg['conditions']}.csv"
-    if not table.is_file():
-        raise ValueError(f"{model.name}: the page's data {table} is missing")
-    row = report.read_episodes(table).get(cfg["mode"])
-    if row is None or cfg["seed"] not in row.seeds:
-        raise ValueError(f"{table} has no row for {model.name}")
-    k = row.seeds.index(cfg["seed"])
-    seeds = row.episode_seeds
-    if seeds != tuple(range(seeds[0], seeds[0] + len(seeds))):
-        raise ValueError(f"{table}: episode seeds {seeds} are not consecutive")
-    metrics = evaluate(
-        cfg["task"],
-        None,
-        episodes=len(seeds),
-        seed=seeds[0],
-        policy=str(model),
-        conditions=cfg["conditions"],
-        env_kwargs=dict(cfg["env_kwargs"]),
-    )
+    row, k, metrics = report.replay_row(model, DATA)
     cost = np.array([m.cost for m in metrics])
     rel = np.abs(cost / row.cost[k] - 1.0)
     return {

@@ -178,7 +178,8 @@ def report(res: dict[str, Any], cartpole: float, imports: float | None, small: f
 
     cfg = info["config"]
     changed = [f"--n-envs {cfg['n_envs']}"] if cfg["n_envs"] != N_ENVS else []
-    changed += [] if cfg["stagger"] else ["--no-stagger"]
+    if not cfg["stagger"]:
+        changed.append("--no-stagger")
     if cfg["local_reward"] != LOCAL_REWARD:
         changed.append(f"--local-reward {cfg['local_reward']:g}")
     changed += [f"--hp {k}={v}" for k, v in cfg["hparams"].items()]

@@ -67,6 +67,10 @@ def test_main_job_defaults():
         (["--hp", "net_arch=[64, 0]"], "--hp net_arch"),
         (["--algo", "td3", "--hp", "log_std_init=-2"], "unknown --hp keys"),
         (["--stop-after", "0"], "--stop-after"),
+        (["--local-reward", "1.5"], "--local-reward: local_reward must be a number in [0, 1]"),
+        (["--local-reward", "nan"], "--local-reward: local_reward must be a number"),
+        (["--local-reward", "0.5", "--centralised"], "--local-reward splits the reward"),
+        (["--stagger", "--centralised"], "--stagger spreads the copies"),
     ],
 )
 def test_bad_arguments_are_clear_errors_before_any_work(tmp_path, capsys, argv, needle):

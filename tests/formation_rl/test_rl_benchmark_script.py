@@ -5,7 +5,6 @@ the statistics page (formation_rl.report), --report-only, and shipped policies r
 from __future__ import annotations
 
 import csv
-import importlib.util
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +12,7 @@ import pytest
 
 pytest.importorskip("stable_baselines3")
 
-from rl_helpers import MAX_STEPS  # noqa: E402
+from rl_helpers import MAX_STEPS, load_script  # noqa: E402
 
 from baselines import evaluate as evaluate_cli  # noqa: E402
 from formation_rl import report  # noqa: E402
@@ -21,13 +20,6 @@ from formation_rl.config import EVAL_SEED  # noqa: E402
 
 SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "rl_benchmark.py"
 EPISODES = 3
-
-
-def load_script():
-    spec = importlib.util.spec_from_file_location("rl_benchmark", SCRIPT)
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
-    return bench
 
 
 def tiny_argv(tmp_path: Path, tasks, conditions, modes, *extra: str) -> list[str]:
@@ -87,7 +79,7 @@ def evaluate_exported(tmp_path: Path, model: Path, task: str, cond: str) -> list
 
 
 def check_pipeline(tmp_path: Path, tasks, conditions, modes) -> None:
-    bench = load_script()
+    bench = load_script("rl_benchmark")
     doc = tmp_path / "docs" / "rl_benchmark.md"
     models = tmp_path / "models"
     argv = tiny_argv(tmp_path, tasks, conditions, modes, "--export-models", str(models))
@@ -153,7 +145,7 @@ def test_benchmark_pipeline(tmp_path):
     ],
 )
 def test_bad_arguments_are_cli_errors_before_any_work(tmp_path, capsys, extra, message):
-    bench = load_script()
+    bench = load_script("rl_benchmark")
     runs, doc = tmp_path / "runs", tmp_path / "page.md"
     with pytest.raises(SystemExit) as exc:
         bench.main(["--runs", str(runs), "--doc", str(doc), "--report-only", *extra])
@@ -164,7 +156,7 @@ def test_bad_arguments_are_cli_errors_before_any_work(tmp_path, capsys, extra, m
 
 
 def test_paths_that_are_files_are_refused(tmp_path, capsys):
-    bench = load_script()
+    bench = load_script("rl_benchmark")
     afile = tmp_path / "afile"
     afile.write_text("x")
     for flag in ("--runs", "--export-models"):
@@ -185,7 +177,7 @@ def test_the_benchmarks_runs_keep_their_configuration_under_the_new_train_defaul
     models = sorted((SCRIPT.parents[1] / "models").glob("*-seed*"))
     if not models:
         pytest.skip("no shipped models")
-    bench = load_script()
+    bench = load_script("rl_benchmark")
     base = bench.train_args(bench.parse_args([]))
     for model in models:
         saved = TrainConfig.from_dict(json.loads((model / "run.json").read_text())["config"])

@@ -54,28 +54,13 @@ SHIPPED = one_model_per_mode()
 @pytest.mark.parametrize("model", SHIPPED, ids=lambda p: p.name)
 def test_shipped_model_reproduces_its_benchmark_row(model):
     pytest.importorskip("stable_baselines3")
-    from baselines.evaluate import evaluate
     from formation_rl import report
 
     assert sorted(p.name for p in model.iterdir()) == sorted(EXPORT_FILES)
     cfg = json.loads((model / RUN_JSON).read_text())["config"]
     assert model.name == f"{cfg['task']}-{cfg['conditions']}-{cfg['mode']}-seed{cfg['seed']}"
-    table = DATA / f"{cfg['task']}-{cfg['conditions']}.csv"
-    assert table.is_file(), f"{model.name} is shipped but the page's data {table} is missing"
-    row = report.read_episodes(table)[cfg["mode"]]
-    assert cfg["seed"] in row.seeds, f"{table} has no row for {model.name}"
-    k = row.seeds.index(cfg["seed"])
-    seeds = row.episode_seeds
-    assert seeds == tuple(range(seeds[0], seeds[0] + len(seeds)))
-    metrics = evaluate(
-        cfg["task"],
-        None,
-        episodes=len(seeds),
-        seed=seeds[0],
-        policy=str(model),
-        conditions=cfg["conditions"],
-        env_kwargs=dict(cfg["env_kwargs"]),
-    )
+    # the page's data and the model's row must exist, with consecutive episode seeds
+    row, k, metrics = report.replay_row(model, DATA)
     np.testing.assert_allclose([m.cost for m in metrics], row.cost[k], rtol=COST_RTOL)
     assert [m.terminated for m in metrics] == row.terminated[k].tolist()
     assert [m.success for m in metrics] == row.success[k].tolist()
