@@ -49,6 +49,8 @@ class Algorithm:
         off_policy: has a replay buffer (saved with checkpoints, capped at the budget).
         fill_defaults: resolves ``None`` defaults from (hp, steps per sub-env and rollout,
             transitions per step, budget in transitions).
+        subclass: ``"module:Class"`` of a drop-in subclass of the SB3 class that trains and
+            loads instead (same hyperparameters, same model files; :mod:`formation_rl.ppo`).
     """
 
     sb3_class: str
@@ -56,6 +58,7 @@ class Algorithm:
     policy_kwargs: dict[str, Any]
     off_policy: bool
     fill_defaults: Callable[[dict[str, Any], int, int, int], None] | None = field(default=None)
+    subclass: str | None = None
 
     @property
     def hp_keys(self) -> list[str]:
@@ -91,6 +94,7 @@ ALGORITHMS: dict[str, Algorithm] = {
         policy_kwargs={"net_arch": NET_ARCH, "log_std_init": -1.0},
         off_policy=False,
         fill_defaults=_rollout_defaults,
+        subclass="formation_rl.ppo:FastPPO",  # SB3's PPO, leaner rollout collection
     ),
     "sac": Algorithm(
         sb3_class="SAC",
@@ -204,10 +208,17 @@ def check_hparams(algo: str, hparams: dict[str, Any]) -> None:
 
 
 def algo_class(name: str):
-    """The stable-baselines3 class of registry entry ``name``."""
+    """The class that trains and loads registry entry ``name``: its ``subclass`` if it has
+    one, else the stable-baselines3 class."""
+    entry = get_algorithm(name)
+    if entry.subclass is not None:
+        import importlib
+
+        module, cls = entry.subclass.split(":")
+        return getattr(importlib.import_module(module), cls)
     import stable_baselines3
 
-    return getattr(stable_baselines3, get_algorithm(name).sb3_class)
+    return getattr(stable_baselines3, entry.sb3_class)
 
 
 def resolve_hparams(

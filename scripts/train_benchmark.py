@@ -15,8 +15,8 @@ Measured in one run of this script, on this machine:
    time minus that of the wrapped calls inside it; an evaluation counts everything inside it.
 
 Phases: env step (``SharedPolicyVecEnv.step_wait``/``reset``), baseline
-(``PassivityController.batch`` during training), policy forward (``policy.forward`` and
-``predict_values`` during collection), buffer (``RolloutBuffer.add`` and
+(``PassivityController.batch`` during training), policy forward (``formation_rl.ppo.act``,
+``policy.forward`` and ``predict_values`` during collection), buffer (``RolloutBuffer.add`` and
 ``compute_returns_and_advantage``), update (``PPO.train``), evaluation (curve points, the env
 fingerprint, the final comparison), checkpoints, plots, and "other" (the rest: SB3's
 collection loop, ``VecNormalize``, callbacks, model construction).
@@ -98,12 +98,13 @@ def instrument(timer: PhaseTimer) -> None:
 
     from baselines.passivity import PassivityController
     from formation_envs.vector import SharedPolicyVecEnv
-    from formation_rl import curves, runs, trainer
+    from formation_rl import curves, ppo, runs, trainer
 
     timer.wrap(SharedPolicyVecEnv, "step_wait", "env step")
     timer.wrap(SharedPolicyVecEnv, "reset", "env step")
     timer.wrap(PassivityController, "batch", "baseline")
     timer.wrap(ActorCriticPolicy, "forward", "policy forward")
+    timer.wrap(ppo, "act", "policy forward")  # FastPPO's collection calls it instead of forward
     timer.wrap(ActorCriticPolicy, "predict_values", "policy forward")
     timer.wrap(RolloutBuffer, "add", "buffer")
     timer.wrap(RolloutBuffer, "compute_returns_and_advantage", "buffer")

@@ -28,7 +28,8 @@ def test_registry_names_real_sb3_classes():
 
     for name in ALGOS:
         cls = algo_class(name)
-        assert cls is getattr(sb3, name.upper())
+        assert issubclass(cls, getattr(sb3, name.upper()))  # SB3's class or a drop-in subclass
+        assert (cls is getattr(sb3, name.upper())) == (get_algorithm(name).subclass is None)
         off = hasattr(cls, "save_replay_buffer")
         assert off == get_algorithm(name).off_policy, name
 

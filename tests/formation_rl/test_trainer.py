@@ -71,7 +71,9 @@ def test_smoke_runs_save_and_load(tmp_path, tiny_train, algo, mode):
     assert info["hyperparameters"]["algorithm"]["buffer_size" if algo != "ppo" else "n_steps"]
     policy = load_run_policy(out)
     assert policy.action_map.mode == mode
-    assert type(policy.model).__name__ == algo.upper()
+    import stable_baselines3
+
+    assert isinstance(policy.model, getattr(stable_baselines3, algo.upper()))
     env = FormationParallelEnv("displacement", conditions="hard", max_steps=MAX_STEPS)
     obs, _ = env.reset(seed=0)
     u = policy(obs)

@@ -1,0 +1,139 @@
+"""formation_rl.ppo: FastPPO's rollout collection gives SB3's numbers bit for bit."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+sb3 = pytest.importorskip("stable_baselines3")
+torch = pytest.importorskip("torch")
+
+from formation_envs.config import DEFAULT_COLLISION_RADIUS  # noqa: E402
+from formation_rl import trainer  # noqa: E402
+from formation_rl.algorithms import model_kwargs  # noqa: E402
+from formation_rl.config import TrainConfig  # noqa: E402
+from formation_rl.ppo import FastPPO, act, covers  # noqa: E402
+
+torch.set_num_threads(1)
+
+BUFFER = ("observations", "actions", "rewards", "episode_starts", "values", "log_probs")
+BUFFER += ("advantages", "returns")
+
+
+def _config(**kw) -> TrainConfig:
+    """A tiny run: 3 copies, 12-step episodes (several time-limit ends per rollout)."""
+    base = {
+        "task": "distance",
+        "n_envs": 3,
+        "timesteps": 3 * 4 * 16 * 3,
+        "hparams": {"n_steps": 16, "batch_size": 48, "n_epochs": 2},
+        "env_kwargs": {"max_steps": 12},
+    }
+    return TrainConfig(**{**base, **kw})
+
+
+def _model(cls, cfg: TrainConfig, **extra):
+    """A model as trainer.make_model builds it, of class ``cls``."""
+    venv = trainer.make_train_env(cfg)
+    hp, policy_kwargs = cfg.hyperparameters()
+    torch.manual_seed(cfg.seed)
+    model = cls(
+        "MlpPolicy",
+        venv,
+        seed=cfg.seed,
+        device="cpu",
+        verbose=0,
+        policy_kwargs=policy_kwargs,
+        **{**model_kwargs(hp, 2), **extra},
+    )
+    trainer.seed_envs(venv, cfg, cfg.seed)
+    return model
+
+
+def _learned(cls, cfg: TrainConfig, **extra):
+    model = _model(cls, cfg, **extra)
+    model.learn(cfg.timesteps)
+    return model
+
+
+def _assert_same(fast, ref) -> None:
+    for name in BUFFER:
+        a, b = getattr(fast.rollout_buffer, name), getattr(ref.rollout_buffer, name)
+        assert np.array_equal(a, b), name
+    for (k, a), (_, b) in zip(
+        fast.policy.state_dict().items(), ref.policy.state_dict().items(), strict=True
+    ):
+        assert torch.equal(a, b), k
+    episodes = [[(e["r"], e["l"]) for e in m.ep_info_buffer] for m in (fast, ref)]  # not "t"
+    assert episodes[0] == episodes[1]
+    assert fast.ep_info_buffer, "the runs must finish episodes (time-limit bootstraps)"
+    vf, vr = fast.get_env(), ref.get_env()
+    assert np.array_equal(vf.obs_rms.mean, vr.obs_rms.mean)
+    assert np.array_equal(vf.ret_rms.var, vr.ret_rms.var)
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [
+        {},  # train.py's defaults: residual, staggered, per-agent rewards, "hard"
+        {"stagger": False, "local_reward": 0.0},
+        {"mode": "passive"},  # energy tanks in the action map
+        {"mode": "pure", "conditions": None},
+        {"augment": True},  # terminal observations rewritten by the wrapper
+    ],
+)
+def test_fast_collection_is_sb3s_bit_for_bit(kw):
+    cfg = _config(**kw)
+    fast, ref = _learned(FastPPO, cfg), _learned(sb3.PPO, cfg)
+    assert fast.num_timesteps == ref.num_timesteps == cfg.timesteps
+    _assert_same(fast, ref)
+
+
+def test_collisions_end_episodes_the_same_way():
+    # two agents start just outside the collision radius: terminations as well as time limits
+    r = DEFAULT_COLLISION_RADIUS
+    start = [[0.0, 0.0], [1.05 * r, 0.0], [1.5, 1.5], [-1.5, 1.5]]
+    cfg = _config(
+        mode="pure",
+        hparams={"n_steps": 16, "batch_size": 48, "log_std_init": 1.0},
+        env_kwargs={"max_steps": 12, "initial_positions": start},
+    )
+    fast, ref = _learned(FastPPO, cfg), _learned(sb3.PPO, cfg)
+    _assert_same(fast, ref)
+    lengths = [e["l"] for e in fast.ep_info_buffer]
+    assert min(lengths) < 12 and max(lengths) == 12  # both ends occurred
+
+
+def test_uncovered_policies_fall_back_to_sb3s_loop():
+    cfg = _config()
+    fast = _model(FastPPO, cfg, use_sde=True)
+    assert not covers(fast.policy)
+    fast.learn(cfg.timesteps)
+    ref = _learned(sb3.PPO, cfg, use_sde=True)
+    _assert_same(fast, ref)
+
+
+def test_act_is_the_policys_forward():
+    cfg = _config()
+    model = _model(FastPPO, cfg)
+    assert covers(model.policy)
+    obs = torch.randn(37, model.observation_space.shape[0])
+    with torch.no_grad():
+        torch.manual_seed(5)
+        mine = act(model.policy, obs)
+        torch.manual_seed(5)
+        theirs = model.policy(obs)
+    for a, b in zip(mine, theirs, strict=True):
+        assert torch.equal(a.reshape(b.shape), b)
+
+
+def test_saved_model_is_an_sb3_ppo_file(tmp_path):
+    cfg = _config()
+    model = _learned(FastPPO, cfg)
+    model.save(tmp_path / "model.zip")
+    loaded = sb3.PPO.load(tmp_path / "model.zip", device="cpu")
+    assert type(loaded) is sb3.PPO
+    obs = np.random.default_rng(0).normal(size=(9, model.observation_space.shape[0]))
+    a, _ = model.predict(obs.astype(np.float32), deterministic=True)
+    b, _ = loaded.predict(obs.astype(np.float32), deterministic=True)
+    assert np.array_equal(a, b)
