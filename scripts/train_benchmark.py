@@ -14,12 +14,15 @@ Measured in one run of this script, on this machine:
    SB3's and the project's methods (SB3 itself is unchanged). Each wrapped call counts its own
    time minus that of the wrapped calls inside it; an evaluation counts everything inside it.
 
-Phases: env step (``SharedPolicyVecEnv.step_wait``/``reset``), baseline
-(``PassivityController.batch`` during training), policy forward (``formation_rl.ppo.act``,
-``policy.forward`` and ``predict_values`` during collection), buffer (``RolloutBuffer.add`` and
-``compute_returns_and_advantage``), update (``PPO.train``), evaluation (curve points, the env
-fingerprint, the final comparison), checkpoints, plots, and "other" (the rest: SB3's
-collection loop, ``VecNormalize``, callbacks, model construction).
+Phases: setup (building the env and the model, once), warm-up (the staggered starts' episode
+of baseline steps at the first reset, once), env step (``SharedPolicyVecEnv.step_wait``/
+``reset``), baseline (``PassivityController.batch`` during training), policy forward
+(``formation_rl.ppo.act``, ``policy.forward`` and ``predict_values`` during collection),
+normalisation (``VecNormalize``'s own share of its ``step_wait``/``reset``), buffer
+(``RolloutBuffer.add`` and ``compute_returns_and_advantage``), update (``PPO.train``),
+evaluation (curve points, the env fingerprint, the final comparison), checkpoints, plots, and
+"other" (the rest: the collection loop's own lines, the action map, callbacks, ``run.json``).
+Collection is env step, baseline, policy forward, normalisation, buffer and other.
 
 Run:  python scripts/train_benchmark.py [--timesteps 256000] [--n-envs B] [--hp KEY=VALUE]
 """
@@ -38,9 +41,12 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 IMPORTS = "import torch, stable_baselines3, formation_rl.trainer, baselines"
 PHASES = (
+    "setup",
+    "warm-up",
     "env step",
     "baseline",
     "policy forward",
+    "normalisation",
     "buffer",
     "update",
     "evaluation",
@@ -48,6 +54,7 @@ PHASES = (
     "plots",
     "other",
 )
+COLLECTION = ("env step", "baseline", "policy forward", "normalisation", "buffer", "other")
 
 
 class PhaseTimer:
@@ -97,9 +104,17 @@ def instrument(timer: PhaseTimer) -> None:
     from stable_baselines3.common.policies import ActorCriticPolicy
 
     from baselines.passivity import PassivityController
+    from stable_baselines3.common.vec_env import VecNormalize
+
     from formation_envs.vector import SharedPolicyVecEnv
     from formation_rl import curves, ppo, runs, trainer
+    from formation_rl.stagger import StaggeredStarts
 
+    timer.wrap(trainer, "make_train_env", "setup", absorb=True)
+    timer.wrap(trainer, "make_model", "setup", absorb=True)
+    timer.wrap(StaggeredStarts, "reset", "warm-up", absorb=True)
+    timer.wrap(VecNormalize, "step_wait", "normalisation")
+    timer.wrap(VecNormalize, "reset", "normalisation")
     timer.wrap(SharedPolicyVecEnv, "step_wait", "env step")
     timer.wrap(SharedPolicyVecEnv, "reset", "env step")
     timer.wrap(PassivityController, "batch", "baseline")
@@ -148,21 +163,30 @@ def cartpole_rate(steps: int, threads: int, n_envs: int = 32) -> float:
     return model.num_timesteps / (time.perf_counter() - t0)
 
 
-def residual_run(out: Path, **config: Any) -> dict[str, Any]:
+def residual_run(out: Path, sb3_ppo: bool = False, **config: Any) -> dict[str, Any]:
     """One instrumented :func:`formation_rl.trainer.run` at the defaults but ``config``
-    (:class:`~formation_rl.config.TrainConfig` fields)."""
+    (:class:`~formation_rl.config.TrainConfig` fields); ``sb3_ppo``: trained by
+    ``stable_baselines3.PPO`` itself instead of the registry's ``FastPPO`` (the same numbers,
+    SB3's own rollout loop)."""
+    import dataclasses
+
+    from formation_rl import algorithms
     from formation_rl.config import TrainConfig
     from formation_rl.trainer import run
 
     cfg = TrainConfig(**config)
     timer = PhaseTimer()
     instrument(timer)
+    entry = algorithms.ALGORITHMS["ppo"]
+    if sb3_ppo:
+        algorithms.ALGORITHMS["ppo"] = dataclasses.replace(entry, subclass=None)
     try:
         t0 = time.perf_counter()
         info = run(cfg, out, progress=False)
         total = time.perf_counter() - t0
     finally:
         timer.restore()
+        algorithms.ALGORITHMS["ppo"] = entry
     seconds = dict(timer.seconds)
     seconds["other"] = total - sum(seconds.values())
     return {"info": info, "total": total, "seconds": seconds}
@@ -200,13 +224,16 @@ def report(res: dict[str, Any], cartpole: float, imports: float | None, small: f
         "|---|---|---|",
     ]
     lines += [f"| {p} | {sec.get(p, 0.0):.2f} | {sec.get(p, 0.0) / total:.0%} |" for p in PHASES]
-    coll = sum(sec.get(p, 0.0) for p in ("env step", "baseline", "policy forward", "buffer"))
-    coll += sec.get("other", 0.0)
+    coll = sum(sec.get(p, 0.0) for p in COLLECTION)
+    update = sec.get("update", 0.0)
+    epochs = hp["algorithm"].get("n_epochs", 1)
     lines += [
         f"| **total** | {total:.2f} | 100% |",
         "",
-        f"update {sec.get('update', 0.0) / learn:.0%} of the training time; collection "
-        f"(env, baseline, policy forward, buffer, other) {coll / learn:.0%}",
+        f"- update {update / learn:.0%} of the training time; collection ({', '.join(COLLECTION)}) "
+        f"{coll / learn:.0%} of the training time, {coll / total:.0%} of the end-to-end time",
+        f"- the update alone: {steps:,} agent-steps × {epochs} epochs in {update:.2f} s, a cap of "
+        f"{steps / max(update, 1e-9):,.0f} agent-steps/s however fast collection gets",
     ]
     if imports is not None and small is not None:
         lines.append(f"- import torch + SB3 + project: {imports:.2f} s")
@@ -235,6 +262,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     )
     p.add_argument("--local-reward", type=float, default=None, help="as train.py")
     p.add_argument("--max-steps", type=int, default=None, help="episode length (smoke tests)")
+    p.add_argument(
+        "--sb3-ppo",
+        action="store_true",
+        help="also train the same run with stable_baselines3.PPO (SB3's own rollout loop)",
+    )
     p.add_argument("--eval-episodes", type=int, default=None, help="as train.py")
     args = p.parse_args(argv)
     if min(args.timesteps, args.cartpole_steps, args.cartpole_envs) < 1:
@@ -264,9 +296,24 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 [py, "train.py", "--timesteps", "2048", "--no-progress", "--out", f"{tmp}/small"]
             )
         res = residual_run(Path(tmp) / "main", **config)
+        sb3 = residual_run(Path(tmp) / "sb3", sb3_ppo=True, **config) if args.sb3_ppo else None
     cartpole = cartpole_rate(args.cartpole_steps, res["info"]["torch_threads"], args.cartpole_envs)
     print(report(res, cartpole, imports, small))
-    return {**res, "cartpole": cartpole, "imports": imports, "small": small}
+    if sb3 is not None:
+        print(sb3_line(res, sb3))
+    return {**res, "cartpole": cartpole, "imports": imports, "small": small, "sb3": sb3}
+
+
+def sb3_line(fast: dict[str, Any], sb3: dict[str, Any]) -> str:
+    """FastPPO's collection against SB3's own loop, the same run's numbers (``--sb3-ppo``)."""
+    same = fast["info"]["comparison"] == sb3["info"]["comparison"]
+    coll = [sum(r["seconds"].get(p, 0.0) for p in COLLECTION) for r in (fast, sb3)]
+    return (
+        f"- the same run trained by `stable_baselines3.PPO` (SB3's own collect_rollouts): "
+        f"collection {coll[1]:.2f} s against FastPPO's {coll[0]:.2f} s "
+        f"({coll[0] / coll[1]:.2f}×); final comparison "
+        f"{'identical' if same else 'DIFFERENT'}"
+    )
 
 
 if __name__ == "__main__":

@@ -34,16 +34,20 @@ def test_benchmark_times_every_phase_of_a_tiny_run(capsys):
             "16",
             "--eval-episodes",
             "2",
+            "--sb3-ppo",
         ]
     )
     sec = res["seconds"]
-    for phase in ("env step", "baseline", "policy forward", "buffer", "update", "evaluation"):
+    for phase in bench.PHASES[:-1]:  # all but "other", the remainder
         assert sec[phase] > 0, phase  # each wrapped method ran and was timed
     assert sec["other"] >= 0  # exclusive times never exceed the wall time
     assert sum(sec.values()) == pytest.approx(res["total"])
     assert res["info"]["num_timesteps"] >= 256 and res["cartpole"] > 0
     out = capsys.readouterr().out
     assert "agent-steps/s" in out and "| update |" in out and "CartPole" in out
+    # the same run through SB3's own rollout loop ends with the same comparison, bit for bit
+    assert res["sb3"]["info"]["comparison"] == res["info"]["comparison"]
+    assert "final comparison identical" in out
 
 
 def test_phase_timer_subtracts_nested_calls_and_restores():
