@@ -17,8 +17,8 @@ replacement
 So a rollout is bit for bit SB3's, including the value V(o_T) bootstrapped at a time-limit end,
 still evaluated one observation at a time as SB3 does (a batched evaluation would round
 differently): tests/formation_rl/test_ppo.py compares the buffers and the trained parameters
-with the installed SB3's, so a change in SB3's loop shows. Anything :func:`act` does not cover (state
-dependent exploration, squashed or non-Gaussian actions, a features extractor other than
+with the installed SB3's, so a change in SB3's loop shows. Anything :func:`act` does not cover
+(state-dependent exploration, squashed or non-Gaussian actions, a features extractor other than
 ``FlattenExtractor``) falls back to SB3's own ``collect_rollouts``.
 """
 

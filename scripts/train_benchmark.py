@@ -102,10 +102,9 @@ def instrument(timer: PhaseTimer) -> None:
     from stable_baselines3 import PPO
     from stable_baselines3.common.buffers import RolloutBuffer
     from stable_baselines3.common.policies import ActorCriticPolicy
-
-    from baselines.passivity import PassivityController
     from stable_baselines3.common.vec_env import VecNormalize
 
+    from baselines.passivity import PassivityController
     from formation_envs.vector import SharedPolicyVecEnv
     from formation_rl import curves, ppo, runs, trainer
     from formation_rl.stagger import StaggeredStarts
