@@ -80,6 +80,7 @@ def _assert_same(fast, ref) -> None:
         {"mode": "passive"},  # energy tanks in the action map
         {"mode": "pure", "conditions": None},
         {"augment": True},  # terminal observations rewritten by the wrapper
+        {"centralised": True},  # DummyVecEnv + VecMonitor of the gymnasium view
     ],
 )
 def test_fast_collection_is_sb3s_bit_for_bit(kw):
@@ -137,3 +138,20 @@ def test_saved_model_is_an_sb3_ppo_file(tmp_path):
     a, _ = model.predict(obs.astype(np.float32), deterministic=True)
     b, _ = loaded.predict(obs.astype(np.float32), deterministic=True)
     assert np.array_equal(a, b)
+
+
+class _StopAt(sb3.common.callbacks.BaseCallback):
+    def __init__(self, steps: int) -> None:
+        super().__init__()
+        self.steps = steps
+
+    def _on_step(self) -> bool:
+        return self.num_timesteps < self.steps
+
+
+def test_a_callback_stops_both_loops_at_the_same_step():
+    cfg = _config()
+    fast, ref = _model(FastPPO, cfg), _model(sb3.PPO, cfg)
+    for model in (fast, ref):
+        model.learn(cfg.timesteps, callback=_StopAt(250))
+    assert 250 <= fast.num_timesteps == ref.num_timesteps < cfg.timesteps
