@@ -198,6 +198,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-eval", action="store_true", help="skip the final comparison")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.add_argument(
+        "--torch-threads",
+        type=int,
+        default=None,
+        help="torch threads of training (default: 1; on an idle machine a second thread makes "
+        "the update faster, on a busy one several times slower: docs/training_speed.md)",
+    )
+    p.add_argument(
         "--stop-after",
         type=int,
         default=None,
@@ -286,6 +293,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     try:
         if args.stop_after is not None and args.stop_after < 1:
             raise ValueError(f"--stop-after must be a positive integer, got {args.stop_after}")
+        threads = args.torch_threads
+        if threads is not None and threads < 1:
+            raise ValueError(f"--torch-threads must be a positive integer, got {threads}")
         if resume:
             cfg, out = resume_config(args), args.resume
         else:
@@ -302,4 +312,5 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         progress=not args.no_progress,
         evaluate=not args.no_eval,
         stop_after=args.stop_after,
+        torch_threads=args.torch_threads,
     )

@@ -429,15 +429,21 @@ def run(
     evaluate: bool = True,
     stop_after: int | None = None,
     on_curve_point: CurveHook | None = None,
+    torch_threads: int | None = None,
 ) -> dict[str, Any]:
     """Train (or resume) one run, then optionally compare it with the baseline; returns
     ``run.json`` (with ``"comparison"`` rows when evaluated). ValueError before any work if
-    :func:`validate_run` refuses. ``on_curve_point``: :data:`CurveHook`."""
+    :func:`validate_run` refuses or ``torch_threads`` is not a positive integer (default
+    :data:`~formation_rl.config.TORCH_THREADS`; recorded in ``run.json``; results depend on it
+    in the last bits). ``on_curve_point``: :data:`CurveHook`."""
     import torch
 
     out = Path(out)
+    threads = TORCH_THREADS if torch_threads is None else torch_threads
+    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+        raise ValueError(f"--torch-threads must be a positive integer, got {threads!r}")
     validate_run(cfg, out, resume=resume, overwrite=overwrite)
-    torch.set_num_threads(TORCH_THREADS)
+    torch.set_num_threads(threads)
     tr = Trainer(cfg, out, progress=progress, stop_after=stop_after, on_curve_point=on_curve_point)
     if resume:
         tr.resume()

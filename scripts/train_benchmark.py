@@ -162,11 +162,13 @@ def cartpole_rate(steps: int, threads: int, n_envs: int = 32) -> float:
     return model.num_timesteps / (time.perf_counter() - t0)
 
 
-def residual_run(out: Path, sb3_ppo: bool = False, **config: Any) -> dict[str, Any]:
+def residual_run(
+    out: Path, sb3_ppo: bool = False, torch_threads: int | None = None, **config: Any
+) -> dict[str, Any]:
     """One instrumented :func:`formation_rl.trainer.run` at the defaults but ``config``
     (:class:`~formation_rl.config.TrainConfig` fields); ``sb3_ppo``: trained by
     ``stable_baselines3.PPO`` itself instead of the registry's ``FastPPO`` (the same numbers,
-    SB3's own rollout loop)."""
+    SB3's own rollout loop); ``torch_threads``: as ``train.py --torch-threads``."""
     import dataclasses
 
     from formation_rl import algorithms
@@ -181,7 +183,7 @@ def residual_run(out: Path, sb3_ppo: bool = False, **config: Any) -> dict[str, A
         algorithms.ALGORITHMS["ppo"] = dataclasses.replace(entry, subclass=None)
     try:
         t0 = time.perf_counter()
-        info = run(cfg, out, progress=False)
+        info = run(cfg, out, progress=False, torch_threads=torch_threads)
         total = time.perf_counter() - t0
     finally:
         timer.restore()
@@ -266,10 +268,21 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         action="store_true",
         help="also train the same run with stable_baselines3.PPO (SB3's own rollout loop)",
     )
+    p.add_argument("--torch-threads", type=int, default=None, help="as train.py")
+    p.add_argument(
+        "--compare-threads",
+        type=int,
+        default=None,
+        metavar="K",
+        help="also train the same run with K torch threads",
+    )
     p.add_argument("--eval-episodes", type=int, default=None, help="as train.py")
     args = p.parse_args(argv)
     if min(args.timesteps, args.cartpole_steps, args.cartpole_envs) < 1:
         p.error("--timesteps, --cartpole-steps and --cartpole-envs must be positive")
+    for flag in ("torch_threads", "compare_threads"):
+        if getattr(args, flag) is not None and getattr(args, flag) < 1:
+            p.error(f"--{flag.replace('_', '-')} must be a positive integer")
     from formation_rl.cli import hparams_from_args
     from formation_rl.config import TrainConfig
 
@@ -294,24 +307,38 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             small = wall(
                 [py, "train.py", "--timesteps", "2048", "--no-progress", "--out", f"{tmp}/small"]
             )
-        res = residual_run(Path(tmp) / "main", **config)
-        sb3 = residual_run(Path(tmp) / "sb3", sb3_ppo=True, **config) if args.sb3_ppo else None
+        res = residual_run(Path(tmp) / "main", torch_threads=args.torch_threads, **config)
+        variants = []
+        if args.sb3_ppo:
+            label = "trained by `stable_baselines3.PPO` (SB3's own collect_rollouts)"
+            run_ = residual_run(Path(tmp) / "sb3", True, args.torch_threads, **config)
+            variants.append((label, run_))
+        if args.compare_threads is not None:
+            label = f"with {args.compare_threads} torch threads"
+            run_ = residual_run(Path(tmp) / "t", False, args.compare_threads, **config)
+            variants.append((label, run_))
     cartpole = cartpole_rate(args.cartpole_steps, res["info"]["torch_threads"], args.cartpole_envs)
     print(report(res, cartpole, imports, small))
-    if sb3 is not None:
-        print(sb3_line(res, sb3))
-    return {**res, "cartpole": cartpole, "imports": imports, "small": small, "sb3": sb3}
+    for label, other in variants:
+        print(variant_line(label, res, other))
+    return {**res, "cartpole": cartpole, "imports": imports, "small": small, "variants": variants}
 
 
-def sb3_line(fast: dict[str, Any], sb3: dict[str, Any]) -> str:
-    """FastPPO's collection against SB3's own loop, the same run's numbers (``--sb3-ppo``)."""
-    same = fast["info"]["comparison"] == sb3["info"]["comparison"]
-    coll = [sum(r["seconds"].get(p, 0.0) for p in COLLECTION) for r in (fast, sb3)]
+def variant_line(label: str, base: dict[str, Any], other: dict[str, Any]) -> str:
+    """The same run again, ``other``, against ``base``: collection and update times (the
+    one-time setup is left out: a later run in the process does not pay its imports again) and
+    whether the final comparisons agree (``--sb3-ppo``, ``--compare-threads``)."""
+
+    def parts(r: dict[str, Any]) -> tuple[float, float]:
+        return sum(r["seconds"].get(p, 0.0) for p in COLLECTION), r["seconds"].get("update", 0.0)
+
+    (c0, u0), (c1, u1) = parts(base), parts(other)
+    same = base["info"]["comparison"] == other["info"]["comparison"]
     return (
-        f"- the same run trained by `stable_baselines3.PPO` (SB3's own collect_rollouts): "
-        f"collection {coll[1]:.2f} s against FastPPO's {coll[0]:.2f} s "
-        f"({coll[0] / coll[1]:.2f}×); final comparison "
-        f"{'identical' if same else 'DIFFERENT'}"
+        f"- the same run {label}: collection {c1:.2f} s, update {u1:.2f} s, together "
+        f"{c1 + u1:.2f} s, against {c0:.2f} s, {u0:.2f} s and {c0 + u0:.2f} s above "
+        f"({c1 / c0:.2f}×, {u1 / u0:.2f}×, {(c1 + u1) / (c0 + u0):.2f}×); final comparison "
+        f"{'identical' if same else 'different'}"
     )
 
 

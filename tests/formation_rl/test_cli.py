@@ -71,6 +71,7 @@ def test_main_job_defaults():
         (["--local-reward", "nan"], "--local-reward: local_reward must be a number"),
         (["--local-reward", "0.5", "--centralised"], "--local-reward splits the reward"),
         (["--stagger", "--centralised"], "--stagger spreads the copies"),
+        (["--torch-threads", "0"], "--torch-threads must be a positive integer"),
     ],
 )
 def test_bad_arguments_are_clear_errors_before_any_work(tmp_path, capsys, argv, needle):

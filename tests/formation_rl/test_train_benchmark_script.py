@@ -35,6 +35,8 @@ def test_benchmark_times_every_phase_of_a_tiny_run(capsys):
             "--eval-episodes",
             "2",
             "--sb3-ppo",
+            "--compare-threads",
+            "2",
         ]
     )
     sec = res["seconds"]
@@ -46,8 +48,11 @@ def test_benchmark_times_every_phase_of_a_tiny_run(capsys):
     out = capsys.readouterr().out
     assert "agent-steps/s" in out and "| update |" in out and "CartPole" in out
     # the same run through SB3's own rollout loop ends with the same comparison, bit for bit
-    assert res["sb3"]["info"]["comparison"] == res["info"]["comparison"]
+    (_, sb3_run), (_, threads_run) = res["variants"]
+    assert sb3_run["info"]["comparison"] == res["info"]["comparison"]
+    assert "the same run trained by `stable_baselines3.PPO`" in out
     assert "final comparison identical" in out
+    assert threads_run["info"]["torch_threads"] == 2 and "with 2 torch threads" in out
 
 
 def test_phase_timer_subtracts_nested_calls_and_restores():
@@ -76,3 +81,6 @@ def test_bad_arguments_exit_with_a_message():
     assert exc.value.code == 2
     with pytest.raises(SystemExit):
         bench.main(["--n-envs", "0", "--no-subprocesses"])
+    with pytest.raises(SystemExit) as exc:
+        bench.main(["--compare-threads", "0", "--no-subprocesses"])
+    assert exc.value.code == 2

@@ -256,3 +256,14 @@ def test_logged_episodes_are_the_formations_also_with_per_agent_rewards():
     assert np.isclose(infos[0]["episode"]["r"], team, rtol=1e-12)  # the formation's return
     assert all("episode" not in infos[k] for k in range(1, n))  # one entry per formation
     venv.close()
+
+
+def test_torch_threads_are_set_and_recorded(tmp_path, tiny_train):
+    try:
+        info = tiny_train(tmp_path / "two", "--torch-threads", "2", timesteps=512)
+        assert info["torch_threads"] == 2 == torch.get_num_threads()
+    finally:
+        torch.set_num_threads(1)
+    with pytest.raises(ValueError, match="--torch-threads must be a positive integer"):
+        trainer.run(TrainConfig(timesteps=8), tmp_path / "x", torch_threads=0)
+    assert not (tmp_path / "x").exists()
