@@ -1,0 +1,116 @@
+"""Rollout collection and PPO update, variant against variant, interleaved in one process.
+
+A shared machine's speed drifts within minutes, so two training runs one after the other can
+differ by more than the change being measured (scripts/train_benchmark.py runs whole runs in
+sequence). Here every variant is a model built as ``train.py`` builds it (its defaults, the
+same seed), and the variants take turns: rollout r of each, then its update, for
+``--rollouts`` rounds; the medians over the rounds are compared. Variants:
+
+* ``sb3``: ``stable_baselines3.PPO`` itself (SB3's own ``collect_rollouts``), one torch thread;
+* ``fast``: ``formation_rl.ppo.FastPPO``, train.py's learner, one torch thread;
+* ``fast-K``: ``FastPPO`` with K torch threads (``--threads K``).
+
+Printed: per variant the median seconds of a rollout's collection and of its update, in
+microseconds per vec-step (B · N agent-steps) too, and their ratio to ``sb3``.
+
+Run:  python scripts/collection_benchmark.py [--rollouts 8] [--threads 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from typing import Any
+
+
+def build(learner: str) -> Any:
+    """A model of ``learner`` ("sb3" or "fast") at train.py's defaults, ready to collect."""
+    import stable_baselines3
+    import torch
+
+    from formation_rl import trainer
+    from formation_rl.algorithms import model_kwargs
+    from formation_rl.config import TrainConfig
+    from formation_rl.ppo import FastPPO
+
+    cfg = TrainConfig(timesteps=10**9)
+    venv = trainer.make_train_env(cfg)
+    hp, policy_kwargs = cfg.hyperparameters()
+    torch.manual_seed(cfg.seed)
+    cls = FastPPO if learner == "fast" else stable_baselines3.PPO
+    model = cls(
+        "MlpPolicy",
+        venv,
+        seed=cfg.seed,
+        device="cpu",
+        verbose=0,
+        policy_kwargs=policy_kwargs,
+        **model_kwargs(hp, int(venv.action_space.shape[0])),
+    )
+    trainer.seed_envs(venv, cfg, cfg.seed)
+    model._setup_learn(cfg.timesteps, None)  # resets the env (and the staggered warm-up)
+    return model
+
+
+def measure(rollouts: int, threads: int | None) -> dict[str, dict[str, float]]:
+    """Median collection and update seconds per variant over ``rollouts`` interleaved rounds."""
+    import torch
+
+    variants = {"sb3": (build("sb3"), 1), "fast": (build("fast"), 1)}
+    if threads is not None:
+        variants[f"fast-{threads}"] = (build("fast"), threads)
+    times: dict[str, dict[str, list[float]]] = {k: {"collect": [], "update": []} for k in variants}
+    for _ in range(rollouts):
+        for name, (model, n_threads) in variants.items():
+            torch.set_num_threads(n_threads)
+            callback = model._init_callback(None)
+            t0 = time.perf_counter()
+            model.collect_rollouts(model.env, callback, model.rollout_buffer, model.n_steps)
+            t1 = time.perf_counter()
+            model.train()
+            times[name]["collect"].append(t1 - t0)
+            times[name]["update"].append(time.perf_counter() - t1)
+    torch.set_num_threads(1)
+    model = variants["fast"][0]
+    steps = {"vec_steps": model.n_steps, "sub_envs": model.env.num_envs}
+    out = {k: {p: statistics.median(v) for p, v in t.items()} for k, t in times.items()}
+    return {"steps": steps, **out}
+
+
+def report(res: dict[str, dict[str, float]], rollouts: int) -> str:
+    vec_steps, sub_envs = res["steps"]["vec_steps"], res["steps"]["sub_envs"]
+    ref = res["sb3"]
+    lines = [
+        f"train.py's defaults: rollouts of {vec_steps} vec-steps × {sub_envs} sub-environments, "
+        f"{rollouts} interleaved rounds, medians",
+        "",
+        "| variant | collection (s) | per vec-step (µs) | update (s) | collection / sb3 | "
+        "update / sb3 |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, t in res.items():
+        if name == "steps":
+            continue
+        lines.append(
+            f"| {name} | {t['collect']:.3f} | {t['collect'] / vec_steps * 1e6:.0f} | "
+            f"{t['update']:.3f} | {t['collect'] / ref['collect']:.2f}× | "
+            f"{t['update'] / ref['update']:.2f}× |"
+        )
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--rollouts", type=int, default=8, help="interleaved rounds (default 8)")
+    p.add_argument("--threads", type=int, default=None, help="also FastPPO with this many")
+    args = p.parse_args(argv)
+    if args.rollouts < 1 or (args.threads is not None and args.threads < 1):
+        p.error("--rollouts and --threads must be positive integers")
+    res = measure(args.rollouts, args.threads)
+    print(report(res, args.rollouts))
+    return res
+
+
+if __name__ == "__main__":
+    main()
