@@ -4,7 +4,9 @@ A shared machine's speed drifts within minutes, so two training runs one after t
 differ by more than the change being measured (scripts/train_benchmark.py runs whole runs in
 sequence). Here every variant is a model built as ``train.py`` builds it (its defaults, the
 same seed), and the variants take turns: rollout r of each, then its update, for
-``--rollouts`` rounds; the medians over the rounds are compared. Variants:
+``--rollouts`` rounds, in reverse order every other round (so a drift favours no variant); the
+medians over the rounds are compared. The update's arithmetic is the same for ``sb3`` and
+``fast``, so their update ratio shows the measurement's own noise. Variants:
 
 * ``sb3``: ``stable_baselines3.PPO`` itself (SB3's own ``collect_rollouts``), one torch thread;
 * ``fast``: ``formation_rl.ppo.FastPPO``, train.py's learner, one torch thread;
@@ -61,8 +63,10 @@ def measure(rollouts: int, threads: int | None) -> dict[str, dict[str, float]]:
     if threads is not None:
         variants[f"fast-{threads}"] = (build("fast"), threads)
     times: dict[str, dict[str, list[float]]] = {k: {"collect": [], "update": []} for k in variants}
-    for _ in range(rollouts):
-        for name, (model, n_threads) in variants.items():
+    names = list(variants)
+    for r in range(rollouts):
+        for name in names if r % 2 == 0 else names[::-1]:  # no variant always goes first
+            model, n_threads = variants[name]
             torch.set_num_threads(n_threads)
             callback = model._init_callback(None)
             t0 = time.perf_counter()
