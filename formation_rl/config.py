@@ -34,8 +34,9 @@ N_ENVS = 32
 ROLLOUT_COPIES = 8
 #: Copies of the centralised route (whole-episode rollouts; its envs cannot be staggered).
 N_ENVS_CENTRALISED = ROLLOUT_COPIES
-#: torch threads of training (set deliberately: on the shared 2-core machine two threads made
-#: one PPO update 6–8× slower than one, docs/training_speed.md).
+#: torch threads of training unless ``train.py --torch-threads N`` (set deliberately: on the busy
+#: shared 2-core machine two threads made one PPO update 6–8× slower than one, on the idle one
+#: about 1.3–1.5× faster; docs/training_speed.md, "Threads").
 TORCH_THREADS = 1
 #: Formation copy c of a run with --seed k is seeded ENV_SEED_STRIDE · k + c.
 ENV_SEED_STRIDE = 1000
