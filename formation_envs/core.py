@@ -267,6 +267,14 @@ class _Measured:
         return out
 
     @_lazy
+    def constraint_errors(self) -> Array:
+        """|e| per constraint, (B, C) (``Formation.constraint_errors``), read-only: shared by
+        every caller of this state."""
+        out = self.sim.formation.constraint_errors(self.q)
+        out.flags.writeable = False
+        return out
+
+    @_lazy
     def energy(self) -> Array:
         groups, total = self.sim.formation.groups, None
         for k, e in self.errors.items():  # no sum(): its 0 + array is one more pass
@@ -687,6 +695,11 @@ class FormationSim:
     def min_distance(self) -> Array:
         """Smallest distance between any two agents, ``(B,)`` (exact for every N)."""
         return self._measured().distances[1]
+
+    def constraint_errors(self) -> Array:
+        """|e| per constraint in ``formation.constraints`` order, ``(B, C)``, read-only; computed
+        once per state (the failure-aware infos and the per-agent cost shares both use it)."""
+        return self._m.constraint_errors
 
     def min_constraint_distance(self) -> Array:
         """Smallest distance between two agents sharing a constraint, ``(B,)``: where bearings

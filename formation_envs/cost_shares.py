@@ -47,11 +47,22 @@ class CostShares:
         self.energy_weights = constraint_energy_weights(formation)  # w_j, (C,)
         self.share = member / member.sum(axis=1, keepdims=True)  # 1/|members_j|, (C, N)
 
-    def terms(self, q: Array, qdot: Array, masses: Array, v_star: Array, force: Array) -> Array:
+    def terms(
+        self,
+        q: Array,
+        qdot: Array,
+        masses: Array,
+        v_star: Array,
+        force: Array,
+        errors: Array | None = None,
+    ) -> Array:
         """c_{k,i}, (B, N), of positions ``q`` and velocities ``qdot`` (B, N, d), masses (B, N),
-        v* (B, d) and the applied force ũ (B, N, d)."""
+        v* (B, d) and the applied force ũ (B, N, d); ``errors``: |e| per constraint of ``q``
+        (B, C) when already known (``FormationSim.constraint_errors``)."""
         xi = qdot - v_star[:, None, :]
-        energy = self.energy_weights * np.square(self.formation.constraint_errors(q))  # (B, C)
+        if errors is None:
+            errors = self.formation.constraint_errors(q)
+        energy = self.energy_weights * np.square(errors)  # (B, C)
         return (
             0.5 * masses * np.einsum("bni,bni->bn", xi, xi)
             + energy @ self.share

@@ -315,8 +315,7 @@ class Perturbations:
             return
         alive = ~failed
         active = self.active(failed)
-        f = sim.formation
-        err = f.constraint_errors(sim.q)
+        err = sim.constraint_errors()
         xi = sim.qdot - sim.target_velocity[:, None, :]
         xi2 = np.einsum("bni,bni->bn", xi, xi) * alive
         energy = _sum(active * self.energy_w * err**2, axis=1)

@@ -373,7 +373,12 @@ class _SharedPolicyVecEnv(_BatchedTask):
             return np.repeat(res.rewards, self.n_agents)
         eng, sim = self.engine, self.engine.sim
         terms = self._shares.terms(
-            sim.q, sim.qdot, sim.masses, sim.target_velocity, eng.applied_force
+            sim.q,
+            sim.qdot,
+            sim.masses,
+            sim.target_velocity,
+            eng.applied_force,
+            sim.constraint_errors(),  # shared with the failure-aware infos of this state
         )
         with np.errstate(invalid="ignore", over="ignore"):
             step_reward = -self.config.dt * res.costs

@@ -167,6 +167,22 @@ def test_observations_are_handed_over_once():
     np.testing.assert_array_equal(sim.observations(np.float64).astype(np.float32), want)
 
 
+def test_constraint_errors_are_computed_once_per_state():
+    """sim.constraint_errors() is Formation.constraint_errors of the current state, shared and
+    read-only until the state changes."""
+    config = make_config("distance")
+    rng = np.random.default_rng(0)
+    sim = _sim(config, 4, 1, rng)
+    sim.set_state(*_state(config, 4, rng))
+    first = sim.constraint_errors()
+    np.testing.assert_array_equal(first, config.formation.constraint_errors(sim.q))
+    assert sim.constraint_errors() is first and not first.flags.writeable
+    sim.step(np.ones((4, config.n_agents, config.dim)))
+    moved = sim.constraint_errors()
+    assert moved is not first
+    np.testing.assert_array_equal(moved, config.formation.constraint_errors(sim.q))
+
+
 @pytest.mark.parametrize("threads", [1, 3])
 def test_observation_finiteness_flag_is_exact(threads, threaded):
     """A float64 state that overflows float32 (or a NaN) in one copy makes the flag False."""

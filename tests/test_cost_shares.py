@@ -60,6 +60,7 @@ def test_the_agents_terms_add_up_to_the_step_cost_on_the_nominal_plant(task):
             continue
         args = (sim.q, sim.qdot, sim.masses, sim.target_velocity, eng.applied_force)
         terms = shares.terms(*args)
+        np.testing.assert_array_equal(shares.terms(*args, sim.constraint_errors()), terms)
         expected = _loop_terms(cfg.formation, *args, cfg.effort_weight)
         np.testing.assert_allclose(terms, expected, rtol=1e-12, atol=1e-15)
         infos = eng.infos(np.einsum("bni,bni->b", eng.applied_force, eng.applied_force))
