@@ -30,6 +30,7 @@ from formation_rl.config import (
     REWARD_CLIP,
     ROLLOUT_COPIES,
     TrainConfig,
+    check_torch_threads,
 )
 from formation_rl.runs import default_run_dir, read_run
 
@@ -293,9 +294,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     try:
         if args.stop_after is not None and args.stop_after < 1:
             raise ValueError(f"--stop-after must be a positive integer, got {args.stop_after}")
-        threads = args.torch_threads
-        if threads is not None and threads < 1:
-            raise ValueError(f"--torch-threads must be a positive integer, got {threads}")
+        check_torch_threads(args.torch_threads)
         if resume:
             cfg, out = resume_config(args), args.resume
         else:

@@ -38,6 +38,17 @@ N_ENVS_CENTRALISED = ROLLOUT_COPIES
 #: shared 2-core machine two threads made one PPO update 6–8× slower than one, on the idle one
 #: about 1.3–1.5× faster; docs/training_speed.md, "Threads").
 TORCH_THREADS = 1
+
+
+def check_torch_threads(threads: Any) -> int:
+    """``--torch-threads`` (None: :data:`TORCH_THREADS`) as a positive int; ValueError
+    naming it otherwise."""
+    n = TORCH_THREADS if threads is None else threads
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ValueError(f"--torch-threads must be a positive integer, got {n!r}")
+    return n
+
+
 #: Formation copy c of a run with --seed k is seeded ENV_SEED_STRIDE · k + c.
 ENV_SEED_STRIDE = 1000
 #: VecNormalize's bound on a normalised reward, |r / σ_R| ≤ REWARD_CLIP (SB3's default). It also

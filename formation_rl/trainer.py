@@ -40,8 +40,8 @@ from formation_rl.config import (
     ENV_SEED_STRIDE,
     EVAL_SEED,
     REWARD_CLIP,
-    TORCH_THREADS,
     TrainConfig,
+    check_torch_threads,
 )
 from formation_rl.evaluation import compare, env_fingerprint, episode_costs
 from formation_rl.policy import live_policy
@@ -120,21 +120,23 @@ def seed_envs(venv, cfg: TrainConfig, seed: int) -> None:
     venv.seed(ENV_SEED_STRIDE * seed)
 
 
-def make_model(cfg: TrainConfig, venv, out: Path):
-    """A fresh SB3 model for the run (:meth:`TrainConfig.hyperparameters`), seeded."""
+def make_model(cfg: TrainConfig, venv, out: Path | None = None, cls=None, **extra: Any):
+    """A fresh SB3 model for the run (:meth:`TrainConfig.hyperparameters`), seeded: of class
+    ``cls`` (default: the registry's, :func:`~formation_rl.algorithms.algo_class`) with SB3
+    keyword arguments ``extra`` on top, logging to TensorBoard under ``out`` if given."""
     import torch
 
     hp, policy_kwargs = cfg.hyperparameters()
     torch.manual_seed(cfg.seed)
-    model = algo_class(cfg.algo)(
+    model = (algo_class(cfg.algo) if cls is None else cls)(
         "MlpPolicy",
         venv,
         seed=cfg.seed,
         device="cpu",
         verbose=0,
-        tensorboard_log=str(out / runs.TB_DIR),
+        tensorboard_log=None if out is None else str(out / runs.TB_DIR),
         policy_kwargs=policy_kwargs,
-        **model_kwargs(hp, int(np.prod(venv.action_space.shape))),
+        **{**model_kwargs(hp, int(np.prod(venv.action_space.shape))), **extra},
     )
     seed_envs(venv, cfg, cfg.seed)
     return model
@@ -439,9 +441,7 @@ def run(
     import torch
 
     out = Path(out)
-    threads = TORCH_THREADS if torch_threads is None else torch_threads
-    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
-        raise ValueError(f"--torch-threads must be a positive integer, got {threads!r}")
+    threads = check_torch_threads(torch_threads)
     validate_run(cfg, out, resume=resume, overwrite=overwrite)
     torch.set_num_threads(threads)
     tr = Trainer(cfg, out, progress=progress, stop_after=stop_after, on_curve_point=on_curve_point)

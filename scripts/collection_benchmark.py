@@ -29,28 +29,14 @@ from typing import Any
 def build(learner: str) -> Any:
     """A model of ``learner`` ("sb3" or "fast") at train.py's defaults, ready to collect."""
     import stable_baselines3
-    import torch
 
     from formation_rl import trainer
-    from formation_rl.algorithms import model_kwargs
     from formation_rl.config import TrainConfig
     from formation_rl.ppo import FastPPO
 
     cfg = TrainConfig(timesteps=10**9)
-    venv = trainer.make_train_env(cfg)
-    hp, policy_kwargs = cfg.hyperparameters()
-    torch.manual_seed(cfg.seed)
     cls = FastPPO if learner == "fast" else stable_baselines3.PPO
-    model = cls(
-        "MlpPolicy",
-        venv,
-        seed=cfg.seed,
-        device="cpu",
-        verbose=0,
-        policy_kwargs=policy_kwargs,
-        **model_kwargs(hp, int(venv.action_space.shape[0])),
-    )
-    trainer.seed_envs(venv, cfg, cfg.seed)
+    model = trainer.make_model(cfg, trainer.make_train_env(cfg), cls=cls)
     model._setup_learn(cfg.timesteps, None)  # resets the env (and the staggered warm-up)
     return model
 

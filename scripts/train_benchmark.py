@@ -311,11 +311,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         variants = []
         if args.sb3_ppo:
             label = "trained by `stable_baselines3.PPO` (SB3's own collect_rollouts)"
-            run_ = residual_run(Path(tmp) / "sb3", True, args.torch_threads, **config)
+            run_ = residual_run(
+                Path(tmp) / "sb3", sb3_ppo=True, torch_threads=args.torch_threads, **config
+            )
             variants.append((label, run_))
         if args.compare_threads is not None:
             label = f"with {args.compare_threads} torch threads"
-            run_ = residual_run(Path(tmp) / "t", False, args.compare_threads, **config)
+            run_ = residual_run(Path(tmp) / "t", torch_threads=args.compare_threads, **config)
             variants.append((label, run_))
     cartpole = cartpole_rate(args.cartpole_steps, res["info"]["torch_threads"], args.cartpole_envs)
     print(report(res, cartpole, imports, small))

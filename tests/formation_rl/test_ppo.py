@@ -10,7 +10,6 @@ torch = pytest.importorskip("torch")
 
 from formation_envs.config import DEFAULT_COLLISION_RADIUS  # noqa: E402
 from formation_rl import trainer  # noqa: E402
-from formation_rl.algorithms import model_kwargs  # noqa: E402
 from formation_rl.config import TrainConfig  # noqa: E402
 from formation_rl.ppo import FastPPO, act, covers  # noqa: E402
 
@@ -33,21 +32,8 @@ def _config(**kw) -> TrainConfig:
 
 
 def _model(cls, cfg: TrainConfig, **extra):
-    """A model as trainer.make_model builds it, of class ``cls``."""
-    venv = trainer.make_train_env(cfg)
-    hp, policy_kwargs = cfg.hyperparameters()
-    torch.manual_seed(cfg.seed)
-    model = cls(
-        "MlpPolicy",
-        venv,
-        seed=cfg.seed,
-        device="cpu",
-        verbose=0,
-        policy_kwargs=policy_kwargs,
-        **{**model_kwargs(hp, 2), **extra},
-    )
-    trainer.seed_envs(venv, cfg, cfg.seed)
-    return model
+    """A model as train.py builds it, of class ``cls``."""
+    return trainer.make_model(cfg, trainer.make_train_env(cfg), cls=cls, **extra)
 
 
 def _learned(cls, cfg: TrainConfig, **extra):
