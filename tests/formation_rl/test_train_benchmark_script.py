@@ -81,6 +81,7 @@ def test_bad_arguments_exit_with_a_message():
     assert exc.value.code == 2
     with pytest.raises(SystemExit):
         bench.main(["--n-envs", "0", "--no-subprocesses"])
-    with pytest.raises(SystemExit) as exc:
-        bench.main(["--compare-threads", "0", "--no-subprocesses"])
-    assert exc.value.code == 2
+    for flag in ("--compare-threads", "--torch-threads"):
+        with pytest.raises(SystemExit) as exc:
+            bench.main([flag, "0", "--no-subprocesses"])
+        assert exc.value.code == 2
