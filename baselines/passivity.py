@@ -28,12 +28,15 @@ All functions are batched over any leading axes: observations ``(..., N, size)``
 
 from __future__ import annotations
 
+import functools
+import os
 from collections.abc import Callable
 from dataclasses import dataclass, fields
 
 import numpy as np
 
 from formation_envs.constraints import KINDS
+from formation_envs.core import BACKEND_ENV, numba_available
 from formation_envs.observation import ObservationLayout
 
 Array = np.ndarray
@@ -168,16 +171,23 @@ FORCE_TERMS: dict[str, ForceTerm] = {
     "angle": angle_force,
     "signed_area": signed_area_force,
 }
+_BUILT_IN = dict(FORCE_TERMS)  # the terms the numba kernel repeats
 
 
 def formation_force(layout: ObservationLayout, obs: Array, gains: Gains) -> Array:
     """u^f_i from observations ``(..., size)`` → ``(..., d)``: the sum over i's constraint slots,
     each by its type's term in :data:`FORCE_TERMS` (damping from :meth:`Gains.damping`)."""
-    f = layout.unpack(obs)
-    mask, kind = f["mask"], np.argmax(f["kind"], axis=-1)[..., None]
     missing = [k for k in layout.kinds if k not in FORCE_TERMS]
     if missing:
         raise ValueError(f"no passivity law for constraint types {missing} (FORCE_TERMS)")
+    obs = np.asarray(obs)
+    tables = _kernel_tables(layout, gains) if obs.dtype == np.float64 else None
+    if tables is not None and obs.ndim >= 2 and obs.size:
+        from baselines import passivity_numba
+
+        return passivity_numba.formation_force(obs, *tables)
+    f = layout.unpack(obs)
+    mask, kind = f["mask"], np.argmax(f["kind"], axis=-1)[..., None]
     # only the types some slot has (the argmax of its one-hot, so an empty or failure-masked
     # slot, all zeros, counts as type 0): every slot still gets exactly its own type's term,
     # computed on the same arrays, and masked slots still multiply it (0·inf stays NaN)
@@ -194,6 +204,24 @@ def formation_force(layout: ObservationLayout, obs: Array, gains: Gains) -> Arra
     for c, term in zip(present[:-1], terms[:-1], strict=True):
         np.copyto(forces, term, where=kind == c)
     return _sum(forces * mask, axis=-2)
+
+
+def _kernel_tables(layout: ObservationLayout, gains: Gains) -> tuple[Array, ...] | None:
+    """The numba kernel's tables (:mod:`baselines.passivity_numba`, the same numbers), or None
+    where numpy computes u^f: numba not installed or ``$FORMATION_ENVS_BACKEND=numpy`` (as the
+    simulator's backend), a 3-D layout, or a type whose term is not the built-in one."""
+    if layout.dim != 2 or any(FORCE_TERMS.get(k) is not _BUILT_IN.get(k) for k in layout.kinds):
+        return None
+    return _cached_tables(layout, gains, os.environ.get(BACKEND_ENV, "auto"))
+
+
+@functools.lru_cache(maxsize=32)
+def _cached_tables(layout: ObservationLayout, gains: Gains, backend: str) -> tuple | None:
+    if backend == "numpy" or not numba_available():
+        return None
+    from baselines import passivity_numba
+
+    return passivity_numba.tables(layout, gains.damping)
 
 
 def velocity_force(

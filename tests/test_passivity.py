@@ -489,9 +489,10 @@ def test_controller_speaks_the_normalised_action_space(task):
 @pytest.mark.parametrize("task", sorted(TASKS))
 @pytest.mark.parametrize("dtype", [np.float64, np.float32])
 def test_formation_force_is_the_all_types_select_bit_for_bit(task, dtype):
-    """formation_force evaluates only the types its slots have; the result is, bit for bit, the
-    np.select over every registered type's term, also for empty and failure-masked slots
-    (all-zero one-hot: type 0) and non-finite entries (a masked inf slot gives 0·inf = NaN)."""
+    """formation_force evaluates only the types its slots have (float64: the numba kernel where
+    numba is installed); the result is, bit for bit, the np.select over every registered type's
+    term, also for empty and failure-masked slots (all-zero one-hot: type 0) and non-finite
+    entries (a masked inf slot gives 0·inf = NaN)."""
     cfg = make_config(task, conditions="hard", max_steps=8)
     eng = Engine(cfg, 4)
     for c in range(4):
@@ -511,4 +512,11 @@ def test_formation_force_is_the_all_types_select_bit_for_bit(task, dtype):
             terms = [FORCE_TERMS[k](f, gains.damping(k)) for k in lay.kinds]
             want = np.sum(np.select([kind == c for c in range(lay.n_kinds)], terms) * f["mask"], -2)
             got = formation_force(lay, obs, gains)
-            assert got.dtype == want.dtype and got.tobytes() == want.tobytes()
+            assert got.dtype == want.dtype and same_numbers(got, want)
+
+
+def same_numbers(got: np.ndarray, want: np.ndarray) -> bool:
+    """Bit for bit, except that a NaN may carry either sign (the numba kernel's NaN comes from
+    the same operation, not always from the same operand)."""
+    nan = np.isnan(want)
+    return bool(np.array_equal(nan, np.isnan(got))) and got[~nan].tobytes() == want[~nan].tobytes()

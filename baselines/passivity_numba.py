@@ -1,0 +1,153 @@
+"""The optional numba fast path of :func:`baselines.passivity.formation_force` (``pip install
+'formation-envs[fast]'``): u^f_i of every agent of a batch in one compiled call, slot by slot.
+
+The numpy code of :mod:`baselines.passivity` stays the reference: this module repeats each
+type's term operation by operation (no ``fastmath``, no FMA contraction), so the forces are the
+same numbers bit for bit (``tests/test_passivity_numba.py``; a NaN may differ in its sign bit).
+2-D only (every task; a 3-D formation takes the numpy path). Dot products, and u^f_i's sum of
+its K masked slot terms, add left to right from 0.0, as numpy's reductions over fewer than 8
+entries do (so −0 + −0 gives +0, as in numpy). A slot's type is the argmax of its one-hot
+field (an empty or failure-masked slot, all zeros, counts as type 0; its mask of 0 zeroes the
+term).
+
+Importing this module imports numba and loads (or, the first time, compiles) the kernel;
+:mod:`baselines.passivity` does so only when numba is installed and the backend is not forced
+to numpy (``$FORMATION_ENVS_BACKEND``, as the simulator's).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+Array = np.ndarray
+
+#: The force terms the kernel implements, and their codes in its tables.
+KIND_CODES: dict[str, int] = {
+    "displacement": 0,
+    "distance": 1,
+    "bearing": 2,
+    "angle": 3,
+    "signed_area": 4,
+}
+_TINY = 1e-12  # as baselines.passivity
+
+
+@njit(cache=True, inline="always")
+def _floor(x: float) -> float:
+    """``np.maximum(x, TINY)``: NaN stays NaN."""
+    if x != x or x >= _TINY:
+        return x
+    return _TINY
+
+
+@njit(cache=True)
+def _forces(obs, out, offsets, codes, damping):
+    """u^f (M, 2) of the M 2-D observation rows ``obs`` (M, size) into ``out``.
+
+    ``offsets``: start of slot 0, slot size, K, then the field offsets within a slot (mask,
+    kind, is_vertex, error, r1, w1, r2, w2) and the number of kind columns; ``codes`` (n_kinds,)
+    the kernel code of each kind column; ``damping`` (5,) D of each code."""
+    start, size, n_slots = offsets[0], offsets[1], offsets[2]
+    o_mask, o_kind, o_vert, o_err = offsets[3], offsets[4], offsets[5], offsets[6]
+    o_r1, o_w1, o_r2, o_w2, n_kinds = offsets[7], offsets[8], offsets[9], offsets[10], offsets[11]
+    for row in range(obs.shape[0]):
+        x = obs[row]
+        for k in range(n_slots):
+            s = start + k * size
+            # the slot's type: np.argmax of the one-hot (the first NaN, else the first maximum)
+            kind = 0
+            best = x[s + o_kind]
+            if best == best:
+                for c in range(1, n_kinds):
+                    v = x[s + o_kind + c]
+                    if v != v:
+                        kind = c
+                        break
+                    if v > best:
+                        best, kind = v, c
+            code = codes[kind]
+            damp = damping[code]
+            e, r1, w1 = s + o_err, s + o_r1, s + o_w1
+            if code == 0:  # (r − r*) + D^f w
+                t0 = x[e] + damp * x[w1]
+                t1 = x[e + 1] + damp * x[w1 + 1]
+            elif code == 1:  # r (e + D^d rᵀw)
+                tau = x[e] + damp * (0.0 + x[r1] * x[w1] + x[r1 + 1] * x[w1 + 1])
+                t0, t1 = x[r1] * tau, x[r1 + 1] * tau
+            elif code == 2:  # P_r/|r| (e + D^b P_r w/|r|)
+                n1 = _floor(np.sqrt(0.0 + x[r1] * x[r1] + x[r1 + 1] * x[r1 + 1]))
+                s0, s1 = x[r1] / n1, x[r1 + 1] / n1
+                sw = 0.0 + s0 * x[w1] + s1 * x[w1 + 1]
+                g0 = x[e] + (damp * (x[w1] - s0 * sw)) / n1
+                g1 = x[e + 1] + (damp * (x[w1 + 1] - s1 * sw)) / n1
+                sg = 0.0 + s0 * g0 + s1 * g1
+                t0, t1 = (g0 - s0 * sg) / n1, (g1 - s1 * sg) / n1
+            elif code == 3:  # ∓g (e + d^a ė), 2-D
+                r2, w2 = s + o_r2, s + o_w2
+                a0, a1, b0, b1 = x[r1], x[r1 + 1], x[r2], x[r2 + 1]
+                da0, da1, db0, db1 = x[w1], x[w1 + 1], x[w2], x[w2 + 1]
+                vertex = x[s + o_vert] > 0.5
+                if vertex:
+                    u0, u1, v0, v1 = a0, a1, b0, b1
+                    du0, du1, dv0, dv1 = da0, da1, db0, db1
+                else:
+                    u0, u1, v0, v1 = -a0, -a1, b0 - a0, b1 - a1
+                    du0, du1, dv0, dv1 = -da0, -da1, db0 - da0, db1 - da1
+                nu = _floor(np.sqrt(0.0 + u0 * u0 + u1 * u1))
+                nv = _floor(np.sqrt(0.0 + v0 * v0 + v1 * v1))
+                su0, su1, sv0, sv1 = u0 / nu, u1 / nu, v0 / nv, v1 / nv
+                c_uv = 0.0 + su0 * sv0 + su1 * sv1
+                gu0, gu1 = (sv0 - su0 * c_uv) / nu, (sv1 - su1 * c_uv) / nu
+                c_vu = 0.0 + sv0 * su0 + sv1 * su1
+                gv0, gv1 = (su0 - sv0 * c_vu) / nv, (su1 - sv1 * c_vu) / nv
+                edot = (0.0 + gu0 * du0 + gu1 * du1) + (0.0 + gv0 * dv0 + gv1 * dv1)
+                tau = x[e] + damp * edot
+                if vertex:
+                    t0, t1 = (gu0 + gv0) * tau, (gu1 + gv1) * tau
+                else:
+                    t0, t1 = -gu0 * tau, -gu1 * tau
+            else:  # −½R(r1 − r2)(e + D^s ė), 2-D
+                r2, w2 = s + o_r2, s + o_w2
+                p0, p1 = x[r1 + 1], -x[r1]  # R r1
+                q0, q1 = x[r2 + 1], -x[r2]  # R r2
+                edot = 0.5 * (
+                    (0.0 + q0 * x[w1] + q1 * x[w1 + 1]) - (0.0 + p0 * x[w2] + p1 * x[w2 + 1])
+                )
+                tau = x[e] + damp * edot
+                t0, t1 = (-0.5 * (p0 - q0)) * tau, (-0.5 * (p1 - q1)) * tau
+            mask = x[s + o_mask]
+            if k == 0:
+                out[row, 0], out[row, 1] = 0.0 + t0 * mask, 0.0 + t1 * mask
+            else:
+                out[row, 0], out[row, 1] = out[row, 0] + t0 * mask, out[row, 1] + t1 * mask
+
+
+def formation_force(obs: Array, offsets: Array, codes: Array, damping: Array) -> Array:
+    """u^f ``(..., N, 2)`` of 2-D float64 observations ``(..., N, size)`` (tables:
+    :func:`tables`)."""
+    flat = np.ascontiguousarray(obs).reshape(-1, obs.shape[-1])
+    out = np.empty((flat.shape[0], 2))
+    _forces(flat, out, offsets, codes, damping)
+    return out.reshape(*obs.shape[:-1], 2)
+
+
+def tables(layout, damping_of) -> tuple[Array, Array, Array]:
+    """The kernel's (offsets, codes, damping) for an observation layout; ``damping_of(kind)``
+    gives each type's D."""
+    off = layout.slot_offsets
+    offsets = np.array(
+        [
+            layout.slots.start,
+            layout.slot_size,
+            layout.max_degree,
+            *(off[k].start for k in ("mask", "kind", "is_vertex", "error", "r1", "w1", "r2", "w2")),
+            layout.n_kinds,
+        ],
+        dtype=np.int64,
+    )
+    codes = np.array([KIND_CODES[k] for k in layout.kinds], dtype=np.int64)
+    damping = np.zeros(len(KIND_CODES))
+    for k in layout.kinds:
+        damping[KIND_CODES[k]] = damping_of(k)
+    return offsets, codes, damping
