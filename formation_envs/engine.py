@@ -243,7 +243,7 @@ class Engine:
             obs = self.sim.observations(np.float32, index=idx)
         else:
             self.perturb.reset(idx, self.rngs, self.sim)
-            obs = self.perturb.observe(self.sim, self.steps).astype(np.float32)[idx]
+            obs = self.perturb.observe(self.sim, self.steps, np.float32)[idx]
         self._check_start(obs, idx, "initial_positions" if initial_positions is not None else None)
         if not self._all_started:  # after the check: a refused start is no episode
             self.started[idx] = True
@@ -390,7 +390,7 @@ class Engine:
         """What the agents observe now, ``(B, N, obs_size)`` float32 (noise: the last draw)."""
         if self.perturb is None:
             return self.sim.observations(np.float32)  # built in float32 directly (H4)
-        return self.perturb.observe(self.sim, self.steps).astype(np.float32)
+        return self.perturb.observe(self.sim, self.steps, np.float32)
 
 
 class SingleEngineView:

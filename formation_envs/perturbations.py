@@ -4,7 +4,8 @@
 zeroes (failure) the commanded forces, holds the disturbance, draws the plant parameters, keeps
 the delay buffer, builds the perturbed observations and the failure-aware infos. The kernels
 are pure, batched functions; the equations are in the :mod:`formation_envs.conditions`
-docstring and docs/conditions.md.
+docstring and docs/conditions.md. With the simulator's numba backend the observations and the
+failure-aware infos come from :mod:`formation_envs.perturbations_numba` (the same numbers).
 """
 
 from __future__ import annotations
@@ -20,6 +21,10 @@ from formation_envs.constraints import KINDS, REGISTRY, members
 from formation_envs.dynamics import closed_loop_hamiltonian
 from formation_envs.formation import Formation
 from formation_envs.observation import ObservationBuilder
+
+#: The constraint types whose slot errors the numba observations implement
+#: (:mod:`formation_envs.perturbations_numba`; kept here so the numpy path imports no numba).
+OBSERVE_KINDS = ("displacement", "distance", "bearing", "angle", "signed_area")
 
 if TYPE_CHECKING:  # config imports conditions; keep the runtime free of import cycles
     from formation_envs.config import EnvConfig
@@ -150,6 +155,12 @@ class Perturbations:
                 )
             )
         self._slot_rows: dict[int, Array] = {}  # batch size -> (B, R, slot) with static fields
+        self._kernel_plan: tuple[Array, ...] | None = None  # the numba observe's tables
+        #: whether the numba observe implements every type (a newer type: the numpy path)
+        self._observe_kernel = set(self.config.formation.kinds) <= set(OBSERVE_KINDS)
+        self._no_active = np.ones((1, len(self.config.formation.constraints)), dtype=bool)
+        self._no_failed = np.zeros((1, self.n), dtype=bool)
+        self._pair_tables: tuple[Array, Array, Array] | None = None  # the numba infos' pairs
 
     # ---------------------------------------------------------------- reset
     def reset(self, idx: Array, rngs: Sequence[np.random.Generator], sim: FormationSim) -> None:
@@ -233,8 +244,35 @@ class Perturbations:
         old = (self._head + 1) % (self.cond.delay_steps + 1)  # the oldest entry = k steps ago
         return self._q_hist[old], self._v_hist[old]
 
-    def observe(self, sim: FormationSim, steps: Array) -> Array:
-        """Observations (B, N, size) with delay, noise and failure masks applied."""
+    def observe(self, sim: FormationSim, steps: Array, dtype: type = np.float64) -> Array:
+        """Observations (B, N, size) with delay, noise and failure masks applied, in ``dtype``
+        (computed in float64; with the numba backend by :mod:`formation_envs.perturbations_numba`,
+        the same numbers)."""
+        if sim.backend == "numba" and self._observe_kernel:
+            return self._observe_numba(sim, steps, dtype)
+        return self._observe_numpy(sim, steps).astype(dtype, copy=False)
+
+    def _observe_numba(self, sim: FormationSim, steps: Array, dtype: type) -> Array:
+        from formation_envs import perturbations_numba as kernel
+
+        cond = self.cond
+        if self._kernel_plan is None:
+            self._kernel_plan = (*kernel.plan(self.builder), kernel.offsets(self.builder.layout))
+        rows, target, static, offs = self._kernel_plan
+        qm, vm = self.measured_state(sim)
+        failed = self.failed(steps) if cond.fails else None
+        masked = failed is not None and bool(_or(failed, axis=None))
+        active = self.active(failed) if masked else self._no_active
+        out = np.empty((sim.q.shape[0], self.n, self.builder.layout.size), dtype)
+        kernel.observe(
+            qm, vm, sim.qdot, sim.target_velocity, self._noise, cond.obs_noise_std, cond.noisy,
+            rows, target, self._pair1, self._pair2, self.n_pairs, static, offs,
+            active, masked, failed if masked else self._no_failed,
+            cond.fails and cond.failure.mode == "removed", out,
+        )  # fmt: skip
+        return out
+
+    def _observe_numpy(self, sim: FormationSim, steps: Array) -> Array:
         cond, lay, inc = self.cond, self.builder.layout, self.builder.inc
         qm, vm = self.measured_state(sim)
         r1, w1, r2, w2 = self.builder.relative(qm, vm)
@@ -313,9 +351,12 @@ class Perturbations:
         infos["failed_agent"] = np.where(any_failed, self.fail_agent, -1).astype(float)
         if not _or(any_failed):
             return
-        alive = ~failed
         active = self.active(failed)
         err = sim.constraint_errors()
+        if sim.backend == "numba":
+            self._failure_infos_numba(infos, sim, failed, any_failed, active, err)
+            return
+        alive = ~failed
         xi = sim.qdot - sim.target_velocity[:, None, :]
         xi2 = np.einsum("bni,bni->bn", xi, xi) * alive
         energy = _sum(active * self.energy_w * err**2, axis=1)
@@ -341,6 +382,38 @@ class Perturbations:
             old = infos[key]
             # np.where(any_failed, val, old) is val itself when every copy has a failure
             infos[key] = val if every and val.dtype == old.dtype else np.where(any_failed, val, old)
+
+    def _failure_infos_numba(
+        self,
+        infos: dict[str, Array],
+        sim: FormationSim,
+        failed: Array,
+        any_failed: Array,
+        active: Array,
+        err: Array,
+    ) -> None:
+        """:meth:`update_infos`' failure-aware values by the numba kernel (the same numbers)."""
+        from formation_envs import perturbations_numba as kernel
+
+        if self._pair_tables is None:
+            self._pair_tables = (
+                np.ascontiguousarray(np.stack(self._sensing, axis=1), dtype=np.int64),
+                np.ascontiguousarray(self._pair_member),
+                np.ascontiguousarray(np.stack(self._all_pairs, axis=1), dtype=np.int64),
+            )
+        sensing, pair_member, all_pairs = self._pair_tables
+        removed = self.cond.failure.mode == "removed"
+        keys = ("hamiltonian", "formation_error", "velocity_error", "min_constraint_distance")
+        ham, ferr, verr, cdist = (np.array(infos[k], dtype=np.float64) for k in keys)
+        mdist = np.array(infos["min_distance"], dtype=np.float64) if removed else ham
+        kernel.failure_infos(
+            err, active, failed, any_failed, sim.q, sim.qdot, sim.target_velocity, sim.masses,
+            self.energy_w, sensing, pair_member, all_pairs, removed, ham, ferr, verr, cdist, mdist,
+        )  # fmt: skip
+        infos.update(hamiltonian=ham, formation_error=ferr, velocity_error=verr)
+        infos["min_constraint_distance"] = cdist
+        if removed:
+            infos["min_distance"] = mdist
 
     @staticmethod
     def _pair_dist(q: Array, pairs: tuple[Array, Array]) -> Array:

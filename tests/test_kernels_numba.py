@@ -230,3 +230,30 @@ def test_numpy_backend_imports_no_numba():
     env = {**os.environ, BACKEND_ENV: "auto"}  # auto too: only the explicit numpy env runs
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
     assert done.returncode == 0, done.stderr
+
+
+FAILURE_MODES = ["inert", "removed"]
+
+
+@pytest.mark.parametrize("mode", FAILURE_MODES)
+@pytest.mark.parametrize(("name", "formation"), _formations(), ids=[c[0] for c in _formations()])
+def test_condition_kernels_are_bit_identical(name, formation, mode, kernels):
+    """The conditions' compiled observations and failure-aware infos
+    (formation_envs.perturbations_numba): noise, delay, saturation, wind and a failure that
+    either stays in the formation or is removed from it, on every formation of
+    test_fused_pass_is_bit_identical (3-D, large N, pairwise sums over many constraints)."""
+    from formation_envs.conditions import Conditions, Failure
+
+    cond = Conditions(
+        force_limit=2.0,
+        obs_noise_std=0.05,
+        wind=(0.3,) + (0.0,) * (formation.dim - 1),
+        gust_std=0.2,
+        delay_steps=2,
+        failure=Failure(agent=None, time=None, mode=mode),
+    )
+    task = name if name in TASKS else "heterogeneous"  # any mix of types
+    cfg = make_config(task, formation=formation, max_steps=6, conditions=cond)
+    want = record_run(Engine(cfg, 5, threads=1, backend="numpy"), 14, seed=4, states=True)
+    got = record_run(Engine(cfg, 5, threads=1, backend="numba"), 14, seed=4, states=True)
+    _assert_same(want, got)

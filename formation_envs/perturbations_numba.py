@@ -1,0 +1,269 @@
+"""The optional numba fast path of the conditions (:mod:`formation_envs.perturbations`; the
+simulator's ``backend="numba"``, ``pip install 'formation-envs[fast]'``): the delayed, noisy,
+failure-masked observations of B copies (:func:`observe`) and the failure-aware infos
+(:func:`failure_infos`), each in one compiled call.
+
+The numpy code of :mod:`formation_envs.perturbations` stays the reference: this module repeats
+its arithmetic operation by operation (no ``fastmath``, no FMA contraction), so the results are
+the same numbers bit for bit (``tests/test_kernels_numba.py``). Per incidence row (observing
+agent a, others o1, o2): r1 = (q_o1 − q_a) + σ n, w1 = (q̇_o1 − q̇_a) + σ n′ (and r2, w2; a
+pair's noise is shared by every slot that measures it, "no member" adds 0), the slot error of
+the row's type from the noisy r1, r2 (docs/conditions.md), the slot zeroed (× 0) when one of
+the constraint's members has failed, the velocity error ξ_a = q̇_a − v* + σ n″ from the true
+velocity. Sums over a vector's d entries add left to right from 0.0, as numpy's reductions over
+fewer than 8 entries do; sums over agents and constraints in numpy's pairwise order and squared
+norms in ``einsum``'s (:mod:`formation_envs.kernels_numba`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from formation_envs.constraints import KINDS, TINY
+from formation_envs.kernels_numba import KIND_CODES, _max, _min, _pairwise, _sq
+
+Array = np.ndarray
+
+
+@njit(cache=True, inline="always")
+def _floor(x: float) -> float:
+    """``np.maximum(x, TINY)``: NaN stays NaN."""
+    if x != x or x >= TINY:
+        return x
+    return TINY
+
+
+@njit(cache=True)
+def _observe(
+    qm,
+    vm,
+    qdot,
+    vstar,
+    noise,
+    std,
+    noisy,
+    rows,
+    target,
+    pair1,
+    pair2,
+    n_pairs,
+    static,
+    offs,
+    active,
+    masked,
+    failed,
+    removed,
+    out,
+):
+    """Observations of every copy into ``out`` (B, N, size), any float dtype.
+
+    ``rows`` (R, 7): observing agent, slot, type code, is_vertex, other1, other2, constraint;
+    ``target`` (R, d); ``pair1``/``pair2`` (R,) the noise pair of (a, o1), (a, o2) (``n_pairs``:
+    none); ``static`` (R, slot_size) the static slot fields; ``offs``: slots start, slot size,
+    then the error, r1, w1, r2, w2 offsets within a slot, then the velocity-error start;
+    ``active`` (B, C) and ``failed`` (B, N) used when ``masked`` (``removed``: zero a failed
+    agent's whole row)."""
+    bsz, n, d = qm.shape[0], qm.shape[1], qm.shape[2]
+    size = out.shape[2]
+    start, ssize = offs[0], offs[1]
+    o_err, o_r1, o_w1, o_r2, o_w2, o_vel = offs[2], offs[3], offs[4], offs[5], offs[6], offs[7]
+    n_rows = rows.shape[0]
+    slot = np.empty(ssize)
+    r1 = np.empty(3)
+    w1 = np.empty(3)
+    r2 = np.empty(3)
+    w2 = np.empty(3)
+    p_off = n_pairs * d  # the velocity noise of pair k starts at p_off + k·d
+    own = 2 * n_pairs * d  # the agents' own velocity noise
+    for b in range(bsz):
+        for i in range(n):
+            for c in range(size):
+                out[b, i, c] = 0.0
+        for r in range(n_rows):
+            a, s_idx, code, vertex = rows[r, 0], rows[r, 1], rows[r, 2], rows[r, 3]
+            o1, o2, con = rows[r, 4], rows[r, 5], rows[r, 6]
+            for c in range(d):
+                r1[c] = qm[b, o1, c] - qm[b, a, c]
+                w1[c] = vm[b, o1, c] - vm[b, a, c]
+                r2[c] = qm[b, o2, c] - qm[b, a, c]
+                w2[c] = vm[b, o2, c] - vm[b, a, c]
+            if noisy:
+                k1, k2 = pair1[r], pair2[r]
+                for c in range(d):
+                    r1[c] = r1[c] + std * noise[b, k1 * d + c]
+                    w1[c] = w1[c] + std * noise[b, p_off + k1 * d + c]
+                    if k2 == n_pairs:  # no second member: the zero row of the numpy path
+                        r2[c] = r2[c] + 0.0
+                        w2[c] = w2[c] + 0.0
+                    else:
+                        r2[c] = r2[c] + std * noise[b, k2 * d + c]
+                        w2[c] = w2[c] + std * noise[b, p_off + k2 * d + c]
+            for c in range(ssize):
+                slot[c] = static[r, c]
+            # the slot error of the row's type from the (noisy) r1, r2
+            if code == 0:  # r1 − z*
+                for c in range(d):
+                    slot[o_err + c] = r1[c] - target[r, c]
+            elif code == 1:  # |r1|² − d*²
+                sq = 0.0
+                for c in range(d):
+                    sq += r1[c] * r1[c]
+                slot[o_err] = sq - target[r, 0] * target[r, 0]
+            elif code == 2:  # unit(r1) − s*
+                sq = 0.0
+                for c in range(d):
+                    sq += r1[c] * r1[c]
+                nr = _floor(np.sqrt(sq))
+                for c in range(d):
+                    slot[o_err + c] = r1[c] / nr - target[r, c]
+            elif code == 3:  # cos ∠(va, vb) − cos θ*, 2-D
+                if vertex:
+                    a0, a1, b0, b1 = r1[0], r1[1], r2[0], r2[1]
+                else:
+                    a0, a1, b0, b1 = -r1[0], -r1[1], r2[0] - r1[0], r2[1] - r1[1]
+                na = _floor(np.sqrt(0.0 + a0 * a0 + a1 * a1))
+                nb = _floor(np.sqrt(0.0 + b0 * b0 + b1 * b1))
+                slot[o_err] = (0.0 + (a0 / na) * (b0 / nb) + (a1 / na) * (b1 / nb)) - target[r, 0]
+            else:  # ½ r1 × r2 − A*, 2-D
+                slot[o_err] = 0.5 * (r1[0] * r2[1] - r1[1] * r2[0]) - target[r, 0]
+            for c in range(d):
+                slot[o_r1 + c] = r1[c]
+                slot[o_w1 + c] = w1[c]
+                slot[o_r2 + c] = r2[c]
+                slot[o_w2 + c] = w2[c]
+            keep = not masked or active[b, con]
+            base = start + s_idx * ssize
+            for c in range(ssize):
+                out[b, a, base + c] = slot[c] if keep else slot[c] * 0.0
+        for i in range(n):
+            for c in range(d):
+                x = qdot[b, i, c] - vstar[b, c]
+                if noisy:
+                    x = x + std * noise[b, own + i * d + c]
+                out[b, i, o_vel + c] = x
+            if masked and removed and failed[b, i]:
+                for c in range(size):
+                    out[b, i, c] = 0.0
+
+
+def plan(builder) -> tuple[Array, ...]:
+    """(rows, target, static) of :func:`_observe` for an ``ObservationBuilder`` whose types are
+    all in :data:`formation_envs.perturbations.OBSERVE_KINDS` (codes 0 … 4 of
+    :data:`formation_envs.kernels_numba.KIND_CODES`)."""
+    inc = builder.inc
+    codes = np.array([KIND_CODES[KINDS[k]] for k in inc.kind.tolist()], dtype=np.int64)
+    rows = np.stack(
+        [inc.agent, inc.slot, codes, inc.is_vertex, inc.other1, inc.other2, inc.constraint],
+        axis=1,
+    ).astype(np.int64)
+    target = np.ascontiguousarray(inc.target, dtype=np.float64)
+    return rows, target, np.ascontiguousarray(builder._static, dtype=np.float64)
+
+
+def offsets(layout) -> Array:
+    off = layout.slot_offsets
+    names = ("error", "r1", "w1", "r2", "w2")
+    return np.array(
+        [
+            layout.slots.start,
+            layout.slot_size,
+            *(off[k].start for k in names),
+            layout.velocity_error.start,
+        ],
+        dtype=np.int64,
+    )
+
+
+@njit(cache=True)
+def failure_infos(
+    err,
+    active,
+    failed,
+    any_failed,
+    q,
+    qdot,
+    vstar,
+    masses,
+    energy_w,
+    sensing,
+    pair_member,
+    all_pairs,
+    removed,
+    ham,
+    ferr,
+    verr,
+    cdist,
+    mdist,
+):
+    """The failure-aware info quantities of the copies with a failed agent, written over
+    their entries of ``ham`` … ``mdist`` (B,) (``mdist`` only when ``removed``): H^cl, max |e|
+    and the smallest constraint-partner distance over the active constraints, max |ξ_i| over
+    the live agents, the smallest distance between live agents. ``sensing``/``all_pairs``
+    (P, 2) agent pairs; ``pair_member`` (P, C) bool: constraint c uses sensing pair p."""
+    bsz, n, d = q.shape[0], q.shape[1], q.shape[2]
+    n_con = err.shape[1]
+    terms = np.empty(max(n_con, n))
+    xi2 = np.empty(n)
+    for b in range(bsz):
+        if not any_failed[b]:
+            continue
+        for i in range(n):
+            x0 = qdot[b, i, 0] - vstar[b, 0]
+            x1 = qdot[b, i, 1] - vstar[b, 1]
+            x2 = qdot[b, i, 2] - vstar[b, 2] if d == 3 else 0.0
+            xi2[i] = _sq(x0, x1, x2, d) * (0.0 if failed[b, i] else 1.0)
+        for c in range(n_con):
+            e = err[b, c]
+            terms[c] = ((1.0 if active[b, c] else 0.0) * energy_w[c]) * (e * e)
+        energy = _pairwise(terms, 0, n_con)
+        for i in range(n):
+            terms[i] = masses[b, i] * xi2[i]
+        ham[b] = 0.5 * _pairwise(terms, 0, n) + energy
+        worst = err[b, 0] if active[b, 0] else 0.0
+        for c in range(1, n_con):
+            worst = _max(worst, err[b, c] if active[b, c] else 0.0)
+        ferr[b] = worst
+        vmax = xi2[0]
+        for i in range(1, n):
+            vmax = _max(vmax, xi2[i])
+        verr[b] = np.sqrt(vmax)
+        best = np.inf
+        for p in range(sensing.shape[0]):
+            used = False
+            for c in range(n_con):
+                if active[b, c] and pair_member[p, c]:
+                    used = True
+                    break
+            val = np.inf
+            if used:
+                i, j = sensing[p, 0], sensing[p, 1]
+                val = np.sqrt(
+                    _sq(
+                        q[b, j, 0] - q[b, i, 0],
+                        q[b, j, 1] - q[b, i, 1],
+                        q[b, j, 2] - q[b, i, 2] if d == 3 else 0.0,
+                        d,
+                    )
+                )
+            best = val if p == 0 else _min(best, val)
+        cdist[b] = best
+        if removed:
+            best = np.inf
+            for p in range(all_pairs.shape[0]):
+                i, j = all_pairs[p, 0], all_pairs[p, 1]
+                val = np.inf
+                if not failed[b, i] and not failed[b, j]:
+                    val = np.sqrt(
+                        _sq(
+                            q[b, j, 0] - q[b, i, 0],
+                            q[b, j, 1] - q[b, i, 1],
+                            q[b, j, 2] - q[b, i, 2] if d == 3 else 0.0,
+                            d,
+                        )
+                    )
+                best = val if p == 0 else _min(best, val)
+            mdist[b] = best
+
+
+observe = _observe
