@@ -390,9 +390,14 @@ class _SharedPolicyVecEnv(_BatchedTask):
         keys = list(info)
         # one (keys, B) array and one tolist(); each sub-env gets its own copy of its copy's dict
         rows = np.array([info[k] for k in keys], dtype=float).T.tolist()
-        per_copy = [dict(zip(keys, vals, strict=True)) for vals in rows]
-        n = self.n_agents
-        return [d.copy() for d in per_copy for _ in range(n)]
+        out: list[dict[str, Any]] = []
+        add, others = out.append, range(self.n_agents - 1)
+        for vals in rows:  # one dict per copy for its first agent, copies for the others
+            first = dict(zip(keys, vals, strict=True))
+            add(first)
+            for _ in others:
+                add(first.copy())
+        return out
 
     # ---------------------------------------------------------------- VecEnv plumbing
     def close(self) -> None:

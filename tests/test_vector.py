@@ -625,3 +625,18 @@ def test_shared_policy_vecenv_pickles():
     clone = pickle.loads(pickle.dumps(venv))
     assert type(clone) is SharedPolicyVecEnv
     np.testing.assert_array_equal(clone.positions, venv.positions)
+
+
+def test_shared_info_dicts_are_separate_per_sub_env():
+    """Every sub-env gets its own info dict with its copy's values: writing into one (as SB3's
+    wrappers do with terminal observations) changes no other."""
+    env = SharedPolicyVecEnv("distance", 3, seed=0)
+    env.reset()
+    env.step_async(np.zeros((env.num_envs, 2), dtype=np.float32))
+    _, _, _, infos = env.step_wait()
+    assert len({id(i) for i in infos}) == env.num_envs == 3 * env.n_agents
+    h = env.engine.infos()["hamiltonian"]
+    for k, info in enumerate(infos):
+        assert info["hamiltonian"] == h[k // env.n_agents]
+    infos[0]["hamiltonian"] = -1.0
+    assert infos[1]["hamiltonian"] == h[0]
