@@ -3,31 +3,48 @@
 :class:`FastPPO` is ``stable_baselines3.PPO`` with one method replaced,
 :meth:`~FastPPO.collect_rollouts` (the documented extension point that sb3-contrib's
 ``RecurrentPPO`` and ``MaskablePPO`` also override). The update (``PPO.train``), the rollout
-buffer, the saved model files and ``PPO.load`` are SB3's own. At each step of a rollout the
-replacement
+buffer, the saved model files and ``PPO.load`` are SB3's own. Once per rollout the replacement
+builds a :class:`Plan` of the policy (its layers as plain functions, the constants of the
+Gaussian); at each step it
 
 * samples a ~ N(μ(o), σ²) and evaluates V(o) and log π(a | o) with :func:`act`: the policy's
-  own layers and global torch RNG, in the order SB3's ``ActorCriticPolicy.forward`` uses them,
-  without building a ``torch.distributions.Normal`` (its argument checks and method dispatch
-  cost more than the network at a batch of a few hundred observations);
+  own layers called as functions (``F.linear``, ``torch.tanh``, ``torch.relu``; any other
+  module as it is) instead of through ``nn.Module.__call__``, SB3's preprocessing of a flat
+  ``Box`` observation (``obs.float()``; ``FlattenExtractor`` is the identity on a batch of
+  vectors), torch's global RNG in the order ``ActorCriticPolicy.forward`` uses it, and no
+  ``torch.distributions.Normal`` (its checks and dispatch cost more than the network at a few
+  hundred observations); σ, −2σ² and log σ come from the plan, computed as SB3's
+  ``ones_like(μ) · exp(log_std)`` at the batch's shape (``log_std`` is fixed during a rollout);
+* runs it under ``torch.inference_mode()``: its outputs only become numpy arrays (a callback
+  reading ``values`` or ``obs_tensor`` from the loop's locals gets inference tensors, which
+  autograd cannot save for backward);
+* writes the step into SB3's ``RolloutBuffer`` arrays itself with :func:`store` (the same
+  casts as ``RolloutBuffer.add``, without its reshapes, copies and tensor clones);
 * reads the infos of finished sub-environments only (the shared env reports ``"episode"``
   there and nowhere else; bootstrapping a time-limit end needs only those), instead of looping
   over every sub-environment in Python.
 
-So a rollout is bit for bit SB3's, including the value V(o_T) bootstrapped at a time-limit end,
-still evaluated one observation at a time as SB3 does (a batched evaluation would round
-differently): tests/formation_rl/test_ppo.py compares the buffers and the trained parameters
-with the installed SB3's, so a change in SB3's loop shows. Anything :func:`act` does not cover
-(state-dependent exploration, squashed or non-Gaussian actions, a features extractor other than
-``FlattenExtractor``) falls back to SB3's own ``collect_rollouts``.
+So a rollout is bit for bit SB3's, including the value V(o_T) bootstrapped at a time-limit end
+(:func:`value`, the plan's value layers), still evaluated one observation at a time as SB3 does
+(a batched evaluation would round differently): tests/formation_rl/test_ppo.py compares the
+buffers and the trained parameters with the installed SB3's, so a change in SB3's loop shows.
+Anything :func:`act` does not cover (state-dependent exploration, squashed or non-Gaussian
+actions, a features extractor other than ``FlattenExtractor``, forward hooks on the policy's
+modules) falls back to SB3's own ``collect_rollouts``, and a buffer other than SB3's
+``RolloutBuffer`` of ``Box`` spaces to its own ``add``. The environment's side of a step is
+:class:`formation_rl.normalize.FastVecNormalize`.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 import torch as th
+import torch.nn.functional as F
 from gymnasium import spaces
 from stable_baselines3 import PPO
 from stable_baselines3.common.buffers import RolloutBuffer
@@ -36,14 +53,29 @@ from stable_baselines3.common.distributions import DiagGaussianDistribution
 from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.torch_layers import FlattenExtractor, MlpExtractor
 from stable_baselines3.common.vec_env import VecEnv
+from torch import nn
+from torch.nn.modules import module as _module
 
 #: log √(2π), the constant of the Gaussian log-density (as torch's ``Normal.log_prob``)
 _LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))
 
+#: one layer of a network as a function x ↦ y
+Layer = Callable[[th.Tensor], th.Tensor]
+
+
+def _hooked(m: nn.Module) -> bool:
+    """Whether calling ``m`` runs forward hooks (its own or global) besides ``m.forward``."""
+    return bool(
+        m._forward_hooks
+        or m._forward_pre_hooks
+        or _module._global_forward_hooks
+        or _module._global_forward_pre_hooks
+    )
+
 
 def covers(policy: ActorCriticPolicy) -> bool:
     """Whether :func:`act` reproduces ``policy.forward`` exactly: a diagonal Gaussian without
-    state-dependent exploration or squashing on a shared ``FlattenExtractor``."""
+    state-dependent exploration or squashing on a shared ``FlattenExtractor``, no forward hooks."""
     return (
         type(policy.action_dist) is DiagGaussianDistribution
         and not policy.use_sde
@@ -51,25 +83,135 @@ def covers(policy: ActorCriticPolicy) -> bool:
         and policy.share_features_extractor
         and type(policy.features_extractor) is FlattenExtractor
         and type(policy.mlp_extractor) is MlpExtractor
+        and not any(_hooked(m) for m in policy.modules())
     )
 
 
-def act(policy: ActorCriticPolicy, obs: th.Tensor) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+def _layers(net: nn.Module) -> tuple[Layer, ...]:
+    """``net``'s forward as plain functions: a ``Sequential``'s children in order (flattened),
+    y = x Wᵀ + b for ``nn.Linear``, tanh / relu for ``nn.Tanh`` / ``nn.ReLU``; any other module
+    is called as it is. The functions hold the ``Parameter`` objects (updated in place)."""
+    if type(net) is nn.Sequential:
+        return tuple(f for child in net for f in _layers(child))
+    if type(net) is nn.Linear:
+        weight, bias = net.weight, net.bias
+        return (lambda x: F.linear(x, weight, bias),)
+    if type(net) is nn.Tanh:
+        return (th.tanh,)
+    if type(net) is nn.ReLU and not net.inplace:
+        return (th.relu,)
+    return (net,)
+
+
+def _run(layers: tuple[Layer, ...], x: th.Tensor) -> th.Tensor:
+    for layer in layers:
+        x = layer(x)
+    return x
+
+
+@dataclass(frozen=True)
+class Plan:
+    """What :func:`act` runs for one policy and batch size n during one rollout.
+
+    ``flat``: the features are ``obs.float()`` (SB3's preprocessing of a 1-D ``Box``, then a
+    ``FlattenExtractor``); ``pi``: o ↦ μ (π-latent net, then ``action_net``); ``vf``: o ↦ V
+    (value-latent net, then ``value_net``); ``sigma``, ``neg_two_var``, ``log_sigma``: σ, −2σ²
+    and log σ of shape (n, d), with σ = 1 ⊙ exp(log_std) as SB3's distribution builds it.
+    """
+
+    flat: bool
+    pi: tuple[Layer, ...]
+    vf: tuple[Layer, ...]
+    sigma: th.Tensor
+    neg_two_var: th.Tensor
+    log_sigma: th.Tensor
+
+
+def make_plan(policy: ActorCriticPolicy, n: int) -> Plan:
+    """The :class:`Plan` of ``policy`` (needs :func:`covers`) for batches of ``n``
+    observations; valid while ``log_std`` is unchanged (one rollout)."""
+    space = policy.observation_space
+    mlp = policy.mlp_extractor
+    log_std = policy.log_std
+    with th.no_grad():
+        ones = th.ones((n, *log_std.shape), dtype=log_std.dtype, device=log_std.device)
+        sigma = ones * log_std.exp()  # SB3: th.ones_like(mean) * log_std.exp()
+        neg_two_var = -(2 * sigma**2)
+        log_sigma = sigma.log()
+    return Plan(
+        flat=isinstance(space, spaces.Box) and len(space.shape) == 1,
+        pi=_layers(mlp.policy_net) + _layers(policy.action_net),
+        vf=_layers(mlp.value_net) + _layers(policy.value_net),
+        sigma=sigma,
+        neg_two_var=neg_two_var,
+        log_sigma=log_sigma,
+    )
+
+
+def _features(policy: ActorCriticPolicy, obs: th.Tensor, plan: Plan) -> th.Tensor:
+    """SB3's ``extract_features``: ``obs.float()`` for a batch of flat observations."""
+    return obs.float() if plan.flat and obs.dim() == 2 else policy.extract_features(obs)
+
+
+def act(
+    policy: ActorCriticPolicy, obs: th.Tensor, plan: Plan | None = None
+) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
     """(a, V(o), log π(a | o)) for a batch of observations o, as ``policy(obs)`` gives them
-    (call under ``torch.no_grad()``; needs :func:`covers`).
+    (call under ``torch.no_grad()`` or ``torch.inference_mode()``; needs :func:`covers`;
+    ``plan``: :func:`make_plan` of this batch size, else built here).
 
     a = μ + σ ⊙ ε with μ = action_net(π-latent), σ = exp(log_std), ε ~ N(0, I) from torch's
-    global generator; log π = Σ_j [−(a_j − μ_j)² / (2σ_j²) − log σ_j − log √(2π)].
+    global generator; log π = Σ_j [(a_j − μ_j)² / (−2σ_j²) − log σ_j − log √(2π)] (the sign
+    moved into the constant: x / (−y) = −(x / y) exactly).
     """
-    features = policy.extract_features(obs)  # SB3's preprocessing, then the extractor
-    mlp = policy.mlp_extractor
-    values = policy.value_net(mlp.value_net(features))
-    mean = policy.action_net(mlp.policy_net(features))
-    std = th.ones_like(mean) * policy.log_std.exp()
+    if plan is None or plan.sigma.shape[0] != obs.shape[0]:
+        plan = make_plan(policy, obs.shape[0])
+    features = _features(policy, obs, plan)
+    values = _run(plan.vf, features)
+    mean = _run(plan.pi, features)
     noise = th.empty(mean.shape, dtype=mean.dtype, device=mean.device).normal_()
-    actions = mean + noise * std
-    log_density = -((actions - mean) ** 2) / (2 * std**2) - std.log() - _LOG_SQRT_2PI
+    actions = noise.mul_(plan.sigma).add_(mean)
+    log_density = (actions - mean).pow_(2).div_(plan.neg_two_var)
+    log_density.sub_(plan.log_sigma).sub_(_LOG_SQRT_2PI)
     return actions, values, log_density.sum(dim=1)
+
+
+def value(policy: ActorCriticPolicy, obs: th.Tensor, plan: Plan) -> th.Tensor:
+    """V(o), as ``policy.predict_values(obs)`` gives it (needs :func:`covers`)."""
+    return _run(plan.vf, _features(policy, obs, plan))
+
+
+def fits(buffer: RolloutBuffer) -> bool:
+    """Whether :func:`store` is ``buffer.add``: SB3's own ``RolloutBuffer`` of ``Box`` spaces."""
+    return (
+        type(buffer) is RolloutBuffer
+        and isinstance(buffer.observation_space, spaces.Box)
+        and isinstance(buffer.action_space, spaces.Box)
+    )
+
+
+def store(
+    buffer: RolloutBuffer,
+    obs: np.ndarray,
+    actions: np.ndarray,
+    rewards: np.ndarray,
+    episode_starts: np.ndarray,
+    values: th.Tensor,
+    log_probs: th.Tensor,
+) -> None:
+    """``buffer.add(obs, actions, rewards, episode_starts, values, log_probs)`` (needs
+    :func:`fits`): row ``pos`` of each array, cast to its dtype, then pos += 1 (full at the
+    end)."""
+    pos = buffer.pos
+    buffer.observations[pos] = obs
+    buffer.actions[pos] = actions.reshape((buffer.n_envs, buffer.action_dim))
+    buffer.rewards[pos] = rewards
+    buffer.episode_starts[pos] = episode_starts
+    buffer.values[pos] = values.cpu().numpy().reshape(-1)
+    buffer.log_probs[pos] = log_probs.cpu().numpy()
+    buffer.pos = pos + 1
+    if buffer.pos == buffer.buffer_size:
+        buffer.full = True
 
 
 class FastPPO(PPO):
@@ -92,11 +234,13 @@ class FastPPO(PPO):
         low, high = self.action_space.low, self.action_space.high
         rollout_buffer.reset()
         callback.on_rollout_start()
+        plan = make_plan(policy, env.num_envs)
+        add = partial(store, rollout_buffer) if fits(rollout_buffer) else rollout_buffer.add
         n_steps = 0
         while n_steps < n_rollout_steps:
-            with th.no_grad():
+            with th.inference_mode():
                 obs_tensor = th.as_tensor(self._last_obs, device=self.device)
-                actions, values, log_probs = act(policy, obs_tensor)
+                actions, values, log_probs = act(policy, obs_tensor, plan)
             actions = actions.cpu().numpy()
             clipped_actions = np.clip(actions, low, high)
             new_obs, rewards, dones, infos = env.step(clipped_actions)
@@ -107,9 +251,9 @@ class FastPPO(PPO):
             finished = np.flatnonzero(dones).tolist()
             if finished:
                 self._update_info_buffer([infos[k] for k in finished], np.ones(len(finished)))
-                self._bootstrap_time_limits(rewards, infos, finished)
+                self._bootstrap_time_limits(rewards, infos, finished, plan)
             n_steps += 1
-            rollout_buffer.add(
+            add(
                 self._last_obs,  # type: ignore[arg-type]
                 actions,
                 rewards,
@@ -126,7 +270,9 @@ class FastPPO(PPO):
         callback.on_rollout_end()
         return True
 
-    def _bootstrap_time_limits(self, rewards: np.ndarray, infos: list, finished: list) -> None:
+    def _bootstrap_time_limits(
+        self, rewards: np.ndarray, infos: list, finished: list, plan: Plan
+    ) -> None:
         """r_k += γ V(o_T) for sub-environments whose episode hit the time limit (SB3's rule,
         one observation at a time as SB3 evaluates it)."""
         for k in finished:
@@ -134,5 +280,5 @@ class FastPPO(PPO):
             terminal = info.get("terminal_observation")
             if terminal is not None and info.get("TimeLimit.truncated", False):
                 obs = self.policy.obs_to_tensor(terminal)[0]
-                with th.no_grad():
-                    rewards[k] += self.gamma * self.policy.predict_values(obs)[0]  # type: ignore[arg-type]
+                with th.inference_mode():
+                    rewards[k] += self.gamma * value(self.policy, obs, plan)[0]  # type: ignore[arg-type]

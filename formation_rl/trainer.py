@@ -105,12 +105,13 @@ def action_map_of(venv):
 
 
 def make_train_env(cfg: TrainConfig):
-    """VecNormalize(action map(env)) (module docstring)."""
-    from stable_baselines3.common.vec_env import VecNormalize
+    """VecNormalize(action map(env)) (module docstring), as
+    :class:`~formation_rl.normalize.FastVecNormalize` (SB3's numbers and saved file)."""
+    from formation_rl.normalize import FastVecNormalize
 
     gamma = {**get_algorithm(cfg.algo).defaults, **cfg.hparams}["gamma"]
     clip = REWARD_CLIP if cfg.reward_clip is None else float(cfg.reward_clip)
-    return VecNormalize(
+    return FastVecNormalize(
         make_base_env(cfg), norm_obs=True, norm_reward=True, gamma=gamma, clip_reward=clip
     )
 
@@ -335,7 +336,7 @@ class Trainer:
 
     def resume(self) -> None:
         """Continue from the newest checkpoint (checked by :func:`validate_run`)."""
-        from stable_baselines3.common.vec_env import VecNormalize
+        from formation_rl.normalize import FastVecNormalize
 
         ckpt = runs.latest_checkpoint(self.out)
         if ckpt is None:
@@ -354,7 +355,7 @@ class Trainer:
             )
         self.last_checkpoint = steps
         curves.truncate_curves(self.out, steps)
-        self.venv = VecNormalize.load(str(ckpt / runs.VECNORM_FILE), make_base_env(self.cfg))
+        self.venv = FastVecNormalize.load(str(ckpt / runs.VECNORM_FILE), make_base_env(self.cfg))
         self.venv.training = True
         self.model = algo_class(self.cfg.algo).load(
             str(ckpt / runs.MODEL_FILE), env=self.venv, device="cpu"

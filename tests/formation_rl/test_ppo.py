@@ -2,16 +2,19 @@
 
 from __future__ import annotations
 
+import gymnasium
 import numpy as np
 import pytest
 
 sb3 = pytest.importorskip("stable_baselines3")
 torch = pytest.importorskip("torch")
 
+from stable_baselines3.common.buffers import RolloutBuffer  # noqa: E402
+
 from formation_envs.config import DEFAULT_COLLISION_RADIUS  # noqa: E402
 from formation_rl import trainer  # noqa: E402
 from formation_rl.config import TrainConfig  # noqa: E402
-from formation_rl.ppo import FastPPO, act, covers  # noqa: E402
+from formation_rl.ppo import FastPPO, act, covers, fits, make_plan, store, value  # noqa: E402
 
 torch.set_num_threads(1)
 
@@ -141,3 +144,109 @@ def test_a_callback_stops_both_loops_at_the_same_step():
     for model in (fast, ref):
         model.learn(cfg.timesteps, callback=_StopAt(250))
     assert 250 <= fast.num_timesteps == ref.num_timesteps < cfg.timesteps
+
+
+# ------------------------------------------------------------------ act's plan, store
+def _with_activation(monkeypatch, fn) -> None:
+    """Every model built from a TrainConfig in this test gets activation ``fn``."""
+    original = TrainConfig.hyperparameters
+
+    def hyperparameters(self):
+        hp, policy_kwargs = original(self)
+        return hp, {**policy_kwargs, "activation_fn": fn}
+
+    monkeypatch.setattr(TrainConfig, "hyperparameters", hyperparameters)
+
+
+@pytest.mark.parametrize(
+    ("fn", "functional"),
+    [(torch.nn.Tanh, torch.tanh), (torch.nn.ReLU, torch.relu), (torch.nn.ELU, None)],
+)
+def test_act_runs_each_layer_as_its_module_does(monkeypatch, fn, functional):
+    # tanh and relu as torch functions; an activation act does not know (ELU): the module
+    _with_activation(monkeypatch, fn)
+    model = _model(FastPPO, _config())
+    policy = model.policy
+    assert covers(policy)
+    plan = make_plan(policy, 37)
+    assert len(plan.pi) == len(plan.vf) == 5  # linear, activation, linear, activation, linear
+    for f in plan.pi[1::2] + plan.vf[1::2]:
+        assert f is functional if functional is not None else type(f) is fn
+    obs = torch.randn(37, model.observation_space.shape[0]) * 3
+    for mode in (torch.no_grad, torch.inference_mode):
+        with mode():
+            torch.manual_seed(5)
+            mine = act(policy, obs, plan)
+            torch.manual_seed(5)
+            theirs = policy(obs)
+            v = value(policy, obs, plan)
+            v_sb3 = policy.predict_values(obs)
+        for a, b in zip(mine, theirs, strict=True):
+            assert torch.equal(a.reshape(b.shape), b)
+        assert torch.equal(v, v_sb3)
+
+
+def test_a_relu_policy_collects_sb3s_rollouts(monkeypatch):
+    _with_activation(monkeypatch, torch.nn.ReLU)
+    cfg = _config()
+    _assert_same(_learned(FastPPO, cfg), _learned(sb3.PPO, cfg))
+
+
+def test_act_rebuilds_a_plan_of_another_batch_size():
+    model = _model(FastPPO, _config())
+    obs = torch.randn(5, model.observation_space.shape[0])
+    with torch.no_grad():
+        torch.manual_seed(1)
+        mine = act(model.policy, obs, make_plan(model.policy, 9))
+        torch.manual_seed(1)
+        theirs = model.policy(obs)
+    for a, b in zip(mine, theirs, strict=True):
+        assert torch.equal(a.reshape(b.shape), b)
+
+
+def test_a_forward_hook_sends_collection_to_sb3s_loop():
+    model = _model(FastPPO, _config())
+    handle = model.policy.mlp_extractor.value_net[0].register_forward_hook(lambda m, i, o: o * 2)
+    assert not covers(model.policy)
+    handle.remove()
+    assert covers(model.policy)
+
+
+def test_store_writes_what_add_writes():
+    obs_space = gymnasium.spaces.Box(-np.inf, np.inf, (5,), np.float32)
+    act_space = gymnasium.spaces.Box(-1.0, 1.0, (2,), np.float32)
+    mine, theirs = [RolloutBuffer(3, obs_space, act_space, "cpu", n_envs=4) for _ in range(2)]
+    assert fits(mine)
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        row = (
+            rng.normal(size=(4, 5)).astype(np.float32),
+            rng.normal(size=(4, 2)).astype(np.float32),
+            rng.normal(size=4),  # float64 rewards, cast to the buffer's float32
+            rng.random(4) < 0.5,  # bool episode starts
+            torch.randn(4, 1),
+            torch.randn(4),
+        )
+        store(mine, *row)
+        theirs.add(*row)
+        assert mine.pos == theirs.pos and mine.full == theirs.full
+    assert mine.full
+    for name in BUFFER:
+        a, b = getattr(mine, name), getattr(theirs, name)
+        assert a.dtype == b.dtype and np.array_equal(a, b), name
+
+
+class _Buffer(RolloutBuffer):
+    """A subclass of SB3's buffer: FastPPO must leave it to its own ``add``."""
+
+
+def test_buffers_other_than_sb3s_own_get_their_add(monkeypatch):
+    cfg = _config()
+    calls = []
+    add = RolloutBuffer.add
+    monkeypatch.setattr(RolloutBuffer, "add", lambda buf, *a: calls.append(1) or add(buf, *a))
+    _learned(FastPPO, cfg)
+    assert not calls  # SB3's own buffer: written by store
+    fast = _learned(FastPPO, cfg, rollout_buffer_class=_Buffer)
+    assert not fits(fast.rollout_buffer) and calls
+    _assert_same(fast, _learned(sb3.PPO, cfg, rollout_buffer_class=_Buffer))
