@@ -104,14 +104,15 @@ def action_map_of(venv):
     return wrapper.action_map, wrapper.controller
 
 
-def make_train_env(cfg: TrainConfig):
+def make_train_env(cfg: TrainConfig, normalizer: type | None = None):
     """VecNormalize(action map(env)) (module docstring), as
-    :class:`~formation_rl.normalize.FastVecNormalize` (SB3's numbers and saved file)."""
+    :class:`~formation_rl.normalize.FastVecNormalize` (SB3's numbers and saved file) unless
+    ``normalizer`` names another VecNormalize class (benchmarks pass SB3's own)."""
     from formation_rl.normalize import FastVecNormalize
 
     gamma = {**get_algorithm(cfg.algo).defaults, **cfg.hparams}["gamma"]
     clip = REWARD_CLIP if cfg.reward_clip is None else float(cfg.reward_clip)
-    return FastVecNormalize(
+    return (normalizer or FastVecNormalize)(
         make_base_env(cfg), norm_obs=True, norm_reward=True, gamma=gamma, clip_reward=clip
     )
 

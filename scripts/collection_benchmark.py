@@ -29,14 +29,18 @@ from typing import Any
 def build(learner: str) -> Any:
     """A model of ``learner`` ("sb3" or "fast") at train.py's defaults, ready to collect."""
     import stable_baselines3
+    from stable_baselines3.common.vec_env import VecNormalize
 
     from formation_rl import trainer
     from formation_rl.config import TrainConfig
     from formation_rl.ppo import FastPPO
 
     cfg = TrainConfig(timesteps=10**9)
-    cls = FastPPO if learner == "fast" else stable_baselines3.PPO
-    model = trainer.make_model(cfg, trainer.make_train_env(cfg), cls=cls)
+    if learner == "fast":
+        venv, cls = trainer.make_train_env(cfg), FastPPO
+    else:  # SB3's own PPO and VecNormalize
+        venv, cls = trainer.make_train_env(cfg, VecNormalize), stable_baselines3.PPO
+    model = trainer.make_model(cfg, venv, cls=cls)
     model._setup_learn(cfg.timesteps, None)  # resets the env (and the staggered warm-up)
     return model
 

@@ -107,20 +107,25 @@ def instrument(timer: PhaseTimer) -> None:
     from baselines.passivity import PassivityController
     from formation_envs.vector import SharedPolicyVecEnv
     from formation_rl import curves, ppo, runs, trainer
+    from formation_rl.normalize import FastVecNormalize
     from formation_rl.stagger import StaggeredStarts
 
     timer.wrap(trainer, "make_train_env", "setup", absorb=True)
     timer.wrap(trainer, "make_model", "setup", absorb=True)
     timer.wrap(StaggeredStarts, "reset", "warm-up", absorb=True)
     timer.wrap(VecNormalize, "step_wait", "normalisation")
+    timer.wrap(FastVecNormalize, "step_wait", "normalisation")  # train.py's (SB3's numbers)
     timer.wrap(VecNormalize, "reset", "normalisation")
     timer.wrap(SharedPolicyVecEnv, "step_wait", "env step")
     timer.wrap(SharedPolicyVecEnv, "reset", "env step")
     timer.wrap(PassivityController, "batch", "baseline")
     timer.wrap(ActorCriticPolicy, "forward", "policy forward")
     timer.wrap(ppo, "act", "policy forward")  # FastPPO's collection calls it instead of forward
+    timer.wrap(ppo, "value", "policy forward")  # and this instead of predict_values
+    timer.wrap(ppo, "make_plan", "policy forward")
     timer.wrap(ActorCriticPolicy, "predict_values", "policy forward")
     timer.wrap(RolloutBuffer, "add", "buffer")
+    timer.wrap(ppo, "store", "buffer")  # FastPPO's RolloutBuffer.add
     timer.wrap(RolloutBuffer, "compute_returns_and_advantage", "buffer")
     timer.wrap(PPO, "train", "update", absorb=True)
     timer.wrap(trainer.Trainer, "curve_point", "evaluation", absorb=True)
@@ -167,27 +172,32 @@ def residual_run(
 ) -> dict[str, Any]:
     """One instrumented :func:`formation_rl.trainer.run` at the defaults but ``config``
     (:class:`~formation_rl.config.TrainConfig` fields); ``sb3_ppo``: trained by
-    ``stable_baselines3.PPO`` itself instead of the registry's ``FastPPO`` (the same numbers,
-    SB3's own rollout loop); ``torch_threads``: as ``train.py --torch-threads``."""
+    ``stable_baselines3.PPO`` and ``VecNormalize`` themselves instead of the registry's
+    ``FastPPO`` and train.py's ``FastVecNormalize`` (the same numbers, SB3's own loops);
+    ``torch_threads``: as ``train.py --torch-threads``."""
     import dataclasses
+    import functools
 
-    from formation_rl import algorithms
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from formation_rl import algorithms, trainer
     from formation_rl.config import TrainConfig
     from formation_rl.trainer import run
 
     cfg = TrainConfig(**config)
+    entry, make_env = algorithms.ALGORITHMS["ppo"], trainer.make_train_env
+    if sb3_ppo:  # SB3's PPO and VecNormalize
+        algorithms.ALGORITHMS["ppo"] = dataclasses.replace(entry, subclass=None)
+        trainer.make_train_env = functools.partial(make_env, normalizer=VecNormalize)
     timer = PhaseTimer()
     instrument(timer)
-    entry = algorithms.ALGORITHMS["ppo"]
-    if sb3_ppo:
-        algorithms.ALGORITHMS["ppo"] = dataclasses.replace(entry, subclass=None)
     try:
         t0 = time.perf_counter()
         info = run(cfg, out, progress=False, torch_threads=torch_threads)
         total = time.perf_counter() - t0
     finally:
         timer.restore()
-        algorithms.ALGORITHMS["ppo"] = entry
+        algorithms.ALGORITHMS["ppo"], trainer.make_train_env = entry, make_env
     seconds = dict(timer.seconds)
     seconds["other"] = total - sum(seconds.values())
     return {"info": info, "total": total, "seconds": seconds}
@@ -266,7 +276,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     p.add_argument(
         "--sb3-ppo",
         action="store_true",
-        help="also train the same run with stable_baselines3.PPO (SB3's own rollout loop)",
+        help="also train the same run with stable_baselines3.PPO and VecNormalize (SB3's loops)",
     )
     p.add_argument("--torch-threads", type=int, default=None, help="as train.py")
     p.add_argument(
@@ -310,7 +320,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         res = residual_run(Path(tmp) / "main", torch_threads=args.torch_threads, **config)
         variants = []
         if args.sb3_ppo:
-            label = "trained by `stable_baselines3.PPO` (SB3's own collect_rollouts)"
+            label = "trained by `stable_baselines3.PPO` and `VecNormalize` (SB3's own loops)"
             run_ = residual_run(
                 Path(tmp) / "sb3", sb3_ppo=True, torch_threads=args.torch_threads, **config
             )
