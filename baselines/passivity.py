@@ -29,14 +29,13 @@ All functions are batched over any leading axes: observations ``(..., N, size)``
 from __future__ import annotations
 
 import functools
-import os
 from collections.abc import Callable
 from dataclasses import dataclass, fields
 
 import numpy as np
 
 from formation_envs.constraints import KINDS
-from formation_envs.core import BACKEND_ENV, numba_available
+from formation_envs.core import numba_chosen
 from formation_envs.observation import ObservationLayout
 
 Array = np.ndarray
@@ -208,17 +207,15 @@ def formation_force(layout: ObservationLayout, obs: Array, gains: Gains) -> Arra
 
 def _kernel_tables(layout: ObservationLayout, gains: Gains) -> tuple[Array, ...] | None:
     """The numba kernel's tables (:mod:`baselines.passivity_numba`, the same numbers), or None
-    where numpy computes u^f: numba not installed or ``$FORMATION_ENVS_BACKEND=numpy`` (as the
-    simulator's backend), a 3-D layout, or a type whose term is not the built-in one."""
+    where numpy computes u^f: numba not chosen (:func:`~formation_envs.core.numba_chosen`), a
+    3-D layout, or a type whose term is not the built-in one."""
     if layout.dim != 2 or any(FORCE_TERMS.get(k) is not _BUILT_IN.get(k) for k in layout.kinds):
         return None
-    return _cached_tables(layout, gains, os.environ.get(BACKEND_ENV, "auto"))
+    return _cached_tables(layout, gains) if numba_chosen() else None
 
 
 @functools.lru_cache(maxsize=32)
-def _cached_tables(layout: ObservationLayout, gains: Gains, backend: str) -> tuple | None:
-    if backend == "numpy" or not numba_available():
-        return None
+def _cached_tables(layout: ObservationLayout, gains: Gains) -> tuple[Array, ...]:
     from baselines import passivity_numba
 
     return passivity_numba.tables(layout, gains.damping)

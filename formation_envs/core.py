@@ -24,6 +24,7 @@ the numpy code here stays the reference, and the kernel gives the same numbers b
 
 from __future__ import annotations
 
+import functools
 import importlib.util
 import os
 from concurrent.futures import ThreadPoolExecutor
@@ -104,9 +105,16 @@ def default_threads() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+@functools.cache
 def numba_available() -> bool:
     """Whether numba is installed (without importing it)."""
     return importlib.util.find_spec("numba") is not None
+
+
+def numba_chosen() -> bool:
+    """Whether the optional numba kernels outside the simulator (the baseline's force, the
+    training normaliser) run: numba installed and ``$FORMATION_ENVS_BACKEND`` not ``numpy``."""
+    return os.environ.get(BACKEND_ENV, "auto") != "numpy" and numba_available()
 
 
 def resolve_backend(backend: str | None, formation: Formation) -> str:

@@ -17,6 +17,8 @@ observations (anything else takes SB3's own path), operation by operation SB3's 
 A saved (or pickled, or deep-copied) FastVecNormalize is a plain ``VecNormalize`` with the
 same state, so ``VecNormalize.load`` reads it without this package;
 :meth:`FastVecNormalize.load` reads any saved VecNormalize back as a FastVecNormalize.
+With numba (the ``fast`` extra) the moments and the normalisation of a float32 batch are
+compiled (:mod:`formation_rl.normalize_numba`, the same numbers).
 tests/formation_rl/test_normalize.py compares it with the installed SB3's bit for bit.
 """
 
@@ -32,6 +34,8 @@ from stable_baselines3.common.running_mean_std import RunningMeanStd
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
 
+from formation_envs.core import numba_chosen
+
 #: numpy ≥ 2's ``np.var(..., mean=)``: the variance about a mean computed by the caller
 _VAR_TAKES_MEAN = int(np.__version__.split(".")[0]) >= 2
 #: the dtypes whose ``np.mean`` sums as ``np.var`` does (float16's sums in float32)
@@ -43,11 +47,29 @@ def update_moments(rms: RunningMeanStd, arr: np.ndarray) -> None:
     its ``update_from_moments``, with v about the m already computed (``np.var(mean=)`` with
     ``np.mean(keepdims=True)``: the same sum and division numpy's ``np.var`` does inside, for
     float32/float64 arrays)."""
+    if _compiled(arr):
+        from formation_rl import normalize_numba
+
+        rms.update_from_moments(*normalize_numba.moments(arr), arr.shape[0])
+        return
     if not (_VAR_TAKES_MEAN and type(arr) is np.ndarray and arr.dtype in _FLOATS):
         rms.update(arr)
         return
     mean = np.mean(arr, axis=0, keepdims=True)
     rms.update_from_moments(mean[0], np.var(arr, axis=0, mean=mean), arr.shape[0])
+
+
+def _compiled(x: Any) -> bool:
+    """Whether :mod:`formation_rl.normalize_numba` takes the batch ``x``: a C-contiguous
+    (n ≥ 1, k) float32 ndarray, with numba chosen (:func:`~formation_envs.core.numba_chosen`)."""
+    return (
+        type(x) is np.ndarray
+        and x.dtype == np.float32
+        and x.ndim == 2
+        and x.shape[0] > 0
+        and x.flags.c_contiguous
+        and numba_chosen()
+    )
 
 
 class FastVecNormalize(VecNormalize):
@@ -64,6 +86,11 @@ class FastVecNormalize(VecNormalize):
         if not (self._flat() and isinstance(obs, np.ndarray)):
             return super().normalize_obs(obs)
         rms = self.obs_rms
+        if _compiled(obs) and rms.mean.dtype == rms.var.dtype == np.float64:
+            from formation_rl import normalize_numba
+
+            den = np.sqrt(rms.var + self.epsilon)
+            return normalize_numba.normalize(obs, rms.mean, den, self.clip_obs)
         x = np.subtract(obs, rms.mean)  # float64, as SB3's obs - obs_rms.mean
         if x.dtype != np.result_type(x, rms.var):  # in place only where SB3's dtype is x's
             return super().normalize_obs(obs)

@@ -8,6 +8,7 @@ import pickle
 
 import numpy as np
 import pytest
+from gymnasium import spaces
 
 sb3 = pytest.importorskip("stable_baselines3")
 
@@ -154,3 +155,32 @@ def test_load_resumes_as_the_fast_wrapper_with_sb3s_numbers(tmp_path):
             trainer.seed_envs(venv, cfg, 7)
         assert _same_array(r.reset(), f.reset())
         _step_both(r, f, 30, seed=3)
+
+
+@pytest.mark.parametrize("backend", ["auto", "numpy"])
+def test_float32_batches_of_every_size_are_numpys(backend, monkeypatch):
+    """The compiled moments and normalisation (formation_rl.normalize_numba, with numba) and
+    the numpy path ($FORMATION_ENVS_BACKEND=numpy) both give np.mean/np.var and SB3's
+    normalisation bit for bit: batches of 1 to 1000 rows (counts that are not powers of two
+    round the division), values over 6 decades, both clips reached, a NaN kept."""
+    monkeypatch.setenv("FORMATION_ENVS_BACKEND", backend)
+    rng = np.random.default_rng(5)
+    for n, k in [(1, 4), (3, 56), (7, 9), (100, 56), (128, 56), (129, 3), (1000, 17)]:
+        ref, mine = RunningMeanStd(shape=(k,)), RunningMeanStd(shape=(k,))
+        for _ in range(3):
+            arr = (rng.normal(size=(n, k)) * 10 ** rng.uniform(-3, 3, size=k)).astype(np.float32)
+            ref.update(arr)
+            update_moments(mine, arr)
+            assert _same_array(ref.mean, mine.mean) and _same_array(ref.var, mine.var)
+        sb3_env = VecNormalize.__new__(VecNormalize)
+        fast_env = FastVecNormalize.__new__(FastVecNormalize)
+        for env in (sb3_env, fast_env):
+            env.obs_rms, env.epsilon, env.clip_obs, env.norm_obs = ref, 1e-8, 2.0, True
+            env.observation_space = spaces.Box(-np.inf, np.inf, (k,), np.float32)
+        obs = (3 * rng.normal(size=(n, k))).astype(np.float32) * np.float32(
+            10 ** rng.uniform(-2, 2)
+        )
+        obs[0, 0] = np.nan
+        want, got = sb3_env.normalize_obs(obs), fast_env.normalize_obs(obs)
+        assert got.dtype == want.dtype == np.float32 and got.tobytes() == want.tobytes()
+        assert np.isnan(got[0, 0])
