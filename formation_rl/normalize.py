@@ -61,11 +61,11 @@ def update_moments(rms: RunningMeanStd, arr: np.ndarray) -> None:
 
 def _compiled(x: Any) -> bool:
     """Whether :mod:`formation_rl.normalize_numba` takes the batch ``x``: a C-contiguous
-    (n ≥ 1, k) float32 ndarray, with numba chosen (:func:`~formation_envs.core.numba_chosen`)."""
+    (n ≥ 1, k) float32 ndarray (observations) or (n ≥ 1,) float64 one (returns), with numba
+    chosen (:func:`~formation_envs.core.numba_chosen`)."""
     return (
         type(x) is np.ndarray
-        and x.dtype == np.float32
-        and x.ndim == 2
+        and (x.dtype, x.ndim) in ((np.float32, 2), (np.float64, 1))
         and x.shape[0] > 0
         and x.flags.c_contiguous
         and numba_chosen()
@@ -86,7 +86,7 @@ class FastVecNormalize(VecNormalize):
         if not (self._flat() and isinstance(obs, np.ndarray)):
             return super().normalize_obs(obs)
         rms = self.obs_rms
-        if _compiled(obs) and rms.mean.dtype == rms.var.dtype == np.float64:
+        if _compiled(obs) and obs.ndim == 2 and rms.mean.dtype == rms.var.dtype == np.float64:
             from formation_rl import normalize_numba
 
             den = np.sqrt(rms.var + self.epsilon)

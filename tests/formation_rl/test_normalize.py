@@ -172,6 +172,13 @@ def test_float32_batches_of_every_size_are_numpys(backend, monkeypatch):
             ref.update(arr)
             update_moments(mine, arr)
             assert _same_array(ref.mean, mine.mean) and _same_array(ref.var, mine.var)
+        ref_r, mine_r = RunningMeanStd(shape=()), RunningMeanStd(shape=())
+        for _ in range(3):  # the returns: a float64 vector, numpy's pairwise sums
+            ret = rng.normal(size=n) * 10 ** rng.uniform(-3, 3) + rng.normal()
+            ref_r.update(ret)
+            update_moments(mine_r, ret)
+            assert type(ref_r.mean) is type(mine_r.mean) and ref_r.mean == mine_r.mean
+            assert type(ref_r.var) is type(mine_r.var) and ref_r.var == mine_r.var
         sb3_env = VecNormalize.__new__(VecNormalize)
         fast_env = FastVecNormalize.__new__(FastVecNormalize)
         for env in (sb3_env, fast_env):
