@@ -211,7 +211,11 @@ class Engine:
         self.started = np.zeros(b, dtype=bool)  # copies reset at least once: step() needs all
         self._all_started = False
         cond = config.conditions
-        self.perturb = None if cond.is_nominal else Perturbations(config, self.sim.obs_builder, b)
+        self.perturb = (
+            None
+            if cond.is_nominal
+            else Perturbations(config, self.sim.obs_builder, b, self.sim.backend)
+        )
 
     # ------------------------------------------------------------------ reset
     def seed(self, seed: int | None, index: int) -> None:

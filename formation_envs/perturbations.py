@@ -84,8 +84,13 @@ class Perturbations:
     observation noise). Options that are off draw nothing.
     """
 
-    def __init__(self, config: EnvConfig, builder: ObservationBuilder, num_envs: int) -> None:
+    def __init__(
+        self, config: EnvConfig, builder: ObservationBuilder, num_envs: int, backend: str = "numpy"
+    ) -> None:
         self.cond: Conditions = config.conditions
+        #: ``"numba"``: the compiled kernels of :mod:`formation_envs.perturbations_numba` (the
+        #: simulator's backend; the same numbers)
+        self.backend = backend
         self.config = config
         self.builder = builder
         f = config.formation
@@ -206,6 +211,13 @@ class Perturbations:
     def actuate(self, force: Array, steps: Array) -> tuple[Array, Array]:
         """Applied force ũ (B, N, d) from the commanded one, and which agents saturated."""
         cond = self.cond
+        if self.backend == "numba" and cond.saturates:
+            from formation_envs import perturbations_numba as kernel
+
+            failed = self.failed(steps) if cond.fails else self._no_failed
+            return kernel.actuate(
+                force, cond.force_limit, cond.force_limit_kind == "norm", cond.fails, failed
+            )
         if cond.saturates:
             applied, sat = saturate(force, cond.force_limit, cond.force_limit_kind)
         else:
@@ -248,7 +260,7 @@ class Perturbations:
         """Observations (B, N, size) with delay, noise and failure masks applied, in ``dtype``
         (computed in float64; with the numba backend by :mod:`formation_envs.perturbations_numba`,
         the same numbers)."""
-        if sim.backend == "numba" and self._observe_kernel:
+        if self.backend == "numba" and self._observe_kernel:
             return self._observe_numba(sim, steps, dtype)
         return self._observe_numpy(sim, steps).astype(dtype, copy=False)
 
@@ -353,7 +365,7 @@ class Perturbations:
             return
         active = self.active(failed)
         err = sim.constraint_errors()
-        if sim.backend == "numba":
+        if self.backend == "numba":
             self._failure_infos_numba(infos, sim, failed, any_failed, active, err)
             return
         alive = ~failed

@@ -1,7 +1,8 @@
 """The optional numba fast path of the conditions (:mod:`formation_envs.perturbations`; the
 simulator's ``backend="numba"``, ``pip install 'formation-envs[fast]'``): the delayed, noisy,
-failure-masked observations of B copies (:func:`observe`) and the failure-aware infos
-(:func:`failure_infos`), each in one compiled call.
+failure-masked observations of B copies (:func:`observe`), the failure-aware infos
+(:func:`failure_infos`) and the saturated, failure-zeroed forces (:func:`actuate`), each in one
+compiled call.
 
 The numpy code of :mod:`formation_envs.perturbations` stays the reference: this module repeats
 its arithmetic operation by operation (no ``fastmath``, no FMA contraction), so the results are
@@ -264,6 +265,53 @@ def failure_infos(
                     )
                 best = val if p == 0 else _min(best, val)
             mdist[b] = best
+
+
+@njit(cache=True)
+def _actuate(force, limit, by_norm, fails, failed, applied, sat):
+    bsz, n, d = force.shape
+    for b in range(bsz):
+        for i in range(n):
+            f0, f1 = force[b, i, 0], force[b, i, 1]
+            f2 = force[b, i, 2] if d == 3 else 0.0
+            if by_norm:  # ũ = u · min(1, L / max(|u|, TINY)), saturated where |u| > L
+                norm = np.sqrt(_sq(f0, f1, f2, d))
+                scale = _min(1.0, limit / _max(norm, TINY))
+                for c in range(d):
+                    applied[b, i, c] = force[b, i, c] * scale
+                hit = norm > limit
+            else:  # ũ = clip(u, −L, L), saturated where some |u_c| ≥ L
+                hit = False
+                for c in range(d):
+                    x = force[b, i, c]
+                    applied[b, i, c] = _min(_max(x, -limit), limit)
+                    hit = hit or abs(x) >= limit
+            if fails and failed[b, i]:  # a failed actuator applies nothing (and is not saturated)
+                for c in range(d):
+                    applied[b, i, c] = 0.0
+                hit = False
+            sat[b, i] = hit
+
+
+def actuate(
+    force: Array, limit: float, by_norm: bool, fails: bool, failed: Array
+) -> tuple[Array, Array]:
+    """(ũ (B, N, d), saturated (B, N)) of :meth:`Perturbations.actuate
+    <formation_envs.perturbations.Perturbations.actuate>` with a force limit L: the norm
+    (``by_norm``) or box saturation, then the failed agents' (``failed`` (B, N) when ``fails``)
+    forces zeroed."""
+    applied = np.empty(force.shape)
+    sat = np.empty(force.shape[:2], dtype=np.bool_)
+    _actuate(
+        np.ascontiguousarray(force, dtype=np.float64),
+        float(limit),
+        by_norm,
+        fails,
+        failed,
+        applied,
+        sat,
+    )
+    return applied, sat
 
 
 observe = _observe

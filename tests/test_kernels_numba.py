@@ -238,14 +238,15 @@ FAILURE_MODES = ["inert", "removed"]
 @pytest.mark.parametrize("mode", FAILURE_MODES)
 @pytest.mark.parametrize(("name", "formation"), _formations(), ids=[c[0] for c in _formations()])
 def test_condition_kernels_are_bit_identical(name, formation, mode, kernels):
-    """The conditions' compiled observations and failure-aware infos
-    (formation_envs.perturbations_numba): noise, delay, saturation, wind and a failure that
-    either stays in the formation or is removed from it, on every formation of
+    """The conditions' compiled actuators, observations and failure-aware infos
+    (formation_envs.perturbations_numba): noise, delay, norm or box saturation, wind and a
+    failure that either stays in the formation or is removed from it, on every formation of
     test_fused_pass_is_bit_identical (3-D, large N, pairwise sums over many constraints)."""
     from formation_envs.conditions import Conditions, Failure
 
     cond = Conditions(
         force_limit=2.0,
+        force_limit_kind="box" if mode == "removed" else "norm",  # both saturations
         obs_noise_std=0.05,
         wind=(0.3,) + (0.0,) * (formation.dim - 1),
         gust_std=0.2,
@@ -257,3 +258,26 @@ def test_condition_kernels_are_bit_identical(name, formation, mode, kernels):
     want = record_run(Engine(cfg, 5, threads=1, backend="numpy"), 14, seed=4, states=True)
     got = record_run(Engine(cfg, 5, threads=1, backend="numba"), 14, seed=4, states=True)
     _assert_same(want, got)
+
+
+@pytest.mark.parametrize("kind", ["norm", "box"])
+@pytest.mark.parametrize("dim", [2, 3])
+def test_compiled_actuators_equal_saturate(kind, dim, kernels):
+    """perturbations_numba.actuate = perturbations.saturate, then the failed agents zeroed:
+    forces inside, outside and exactly on the bound (|u| = L, u_c = ±L), zero forces."""
+    from formation_envs import perturbations_numba
+    from formation_envs.perturbations import saturate
+
+    rng = np.random.default_rng(dim)
+    force = rng.normal(size=(40, 5, dim)) * 10 ** rng.uniform(-3, 1, size=(40, 5, 1))
+    limit = 2.0
+    force[0, 0] = 0.0
+    force[1, 0, 0] = limit  # on the box bound
+    force[2, 1, :] = -limit
+    force[3, 2] = limit * np.eye(dim)[0]  # |u| = L
+    failed = rng.random((40, 5)) < 0.2
+    want, want_sat = saturate(force, limit, kind)
+    want = np.where(failed[..., None], 0.0, want)
+    got, got_sat = perturbations_numba.actuate(force, limit, kind == "norm", True, failed)
+    assert got.tobytes() == want.tobytes()
+    np.testing.assert_array_equal(got_sat, want_sat & ~failed)
