@@ -211,7 +211,19 @@ def _kernel_tables(layout: ObservationLayout, gains: Gains) -> tuple[Array, ...]
     3-D layout, or a type whose term is not the built-in one."""
     if layout.dim != 2 or any(FORCE_TERMS.get(k) is not _BUILT_IN.get(k) for k in layout.kinds):
         return None
-    return _cached_tables(layout, gains) if numba_chosen() else None
+    if not numba_chosen():
+        return None
+    key = (id(layout), id(gains))
+    hit = _LAST_TABLES.get(key)
+    if hit is None or hit[0] is not layout or hit[1] is not gains:  # hashing both costs more
+        if len(_LAST_TABLES) >= 64:
+            _LAST_TABLES.clear()
+        hit = _LAST_TABLES[key] = (layout, gains, _cached_tables(layout, gains))
+    return hit[2]
+
+
+#: the tables of the last few (layout, gains) objects, by identity (they are kept alive here)
+_LAST_TABLES: dict[tuple[int, int], tuple] = {}
 
 
 @functools.lru_cache(maxsize=32)
@@ -340,6 +352,9 @@ class PassivityController:
         self.friction = np.asarray(cfg.friction, dtype=float)  # nominal D^r_i (N,)
         self.target_velocity = np.asarray(cfg.target_velocity, dtype=float)
         self.printed_sign = bool(printed_sign)
+        sign = -1.0 if self.printed_sign else 1.0
+        #: (±)D^r_i v* per agent (N, d), the first term of eq. (uv), as velocity_force has it
+        self._nominal_drive = sign * self.friction[..., None] * self.target_velocity
         self.agents = agents
         self._index = {a: k for k, a in enumerate(self.agents)}
         self.clip = bool(clip)
@@ -374,6 +389,14 @@ class PassivityController:
             raise ValueError(
                 f"observations must be shaped (..., {n}, {self.layout.size}), got {obs.shape}"
             )
+        tables = _kernel_tables(self.layout, self.gains) if friction is None and obs.size else None
+        if tables is not None:  # the same numbers in one compiled pass
+            from baselines import passivity_numba
+
+            return passivity_numba.control(
+                obs, tables, self.layout.velocity_error.start, self._nominal_drive,
+                self.gains.D_t, self.action_scale, self.bounds,
+            )  # fmt: skip
         fr = self.friction if friction is None else friction
         u = velocity_force(
             self.layout, obs, self.gains, fr, self.target_velocity, printed_sign=self.printed_sign

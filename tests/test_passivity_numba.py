@@ -112,3 +112,29 @@ def test_where_numpy_computes(monkeypatch):
     monkeypatch.setenv(BACKEND_ENV, "numpy")
     assert formation_force(layout, obs, GAINS).tobytes() == want.tobytes()
     assert calls == [1]
+
+
+@pytest.mark.parametrize(("task", "preset"), PRESETS)
+def test_controller_batch_is_numpys_bit_for_bit(task, preset, monkeypatch):
+    """PassivityController.batch in one compiled pass (u^v + u^f, the action scale, the clip to
+    the action space) equals its numpy path: float32 and float64 observations, normalised
+    actions, the printed sign, clipping off, and forces far beyond the bounds."""
+    layout, obs = closed_loop_observations(task, preset, steps=12)
+    big = obs.copy()
+    big[..., layout.velocity_error] *= 1e3  # |u| far beyond max_force: the clip binds
+    cases = [
+        ({}, {}),
+        ({"normalize_actions": True}, {}),
+        ({}, {"printed_sign": True}),
+        ({}, {"clip": False}),
+    ]
+    for cfg_kw, ctrl_kw in cases:
+        cfg = make_config(task, preset=preset, conditions="hard", friction=0.25, **cfg_kw)
+        ctrl = PassivityController.from_config(cfg, GAINS, **ctrl_kw)  # D^r v* ≠ 0
+        for o in (obs, big, obs.astype(np.float32)):
+            monkeypatch.delenv(BACKEND_ENV, raising=False)
+            got = ctrl.batch(o)
+            monkeypatch.setenv(BACKEND_ENV, "numpy")
+            want = ctrl.batch(o)
+            assert got.shape == want.shape and got.tobytes() == want.tobytes(), (cfg_kw, ctrl_kw)
+    assert np.abs(PassivityController.from_config(cfg, GAINS).batch(big)).max() == cfg.max_force
