@@ -60,14 +60,17 @@ class CostShares:
         v* (B, d) and the applied force ũ (B, N, d); ``errors``: |e| per constraint of ``q``
         (B, C) when already known (``FormationSim.constraint_errors``)."""
         xi = qdot - v_star[:, None, :]
-        if errors is None:
-            errors = self.formation.constraint_errors(q)
-        energy = self.energy_weights * np.square(errors)  # (B, C)
         return (
             0.5 * masses * np.einsum("bni,bni->bn", xi, xi)
-            + energy @ self.share
+            + self.energy_shares(q, errors)
             + self.effort_weight * np.einsum("bni,bni->bn", force, force)
         )
+
+    def energy_shares(self, q: Array, errors: Array | None = None) -> Array:
+        """Σ_{j ∋ i} w_j |e_j|² / |members_j|, (B, N) (``errors`` as in :meth:`terms`)."""
+        if errors is None:
+            errors = self.formation.constraint_errors(q)
+        return (self.energy_weights * np.square(errors)) @ self.share
 
 
 def agent_rewards(team: Array, step_reward: Array, terms: Array, beta: float) -> Array:

@@ -372,6 +372,16 @@ class _SharedPolicyVecEnv(_BatchedTask):
         if self._shares is None:
             return np.repeat(res.rewards, self.n_agents)
         eng, sim = self.engine, self.engine.sim
+        if sim.backend == "numba":  # the same numbers in one compiled pass
+            from formation_envs import cost_shares_numba
+
+            with np.errstate(invalid="ignore", over="ignore"):
+                step_reward = -self.config.dt * res.costs
+            return cost_shares_numba.agent_rewards(
+                sim.qdot, sim.target_velocity, sim.masses, eng.applied_force,
+                self._shares.energy_shares(sim.q, sim.constraint_errors()),
+                self._shares.effort_weight, res.rewards, step_reward, self.local_reward,
+            ).reshape(-1)  # fmt: skip
         terms = self._shares.terms(
             sim.q,
             sim.qdot,

@@ -281,3 +281,29 @@ def test_compiled_actuators_equal_saturate(kind, dim, kernels):
     got, got_sat = perturbations_numba.actuate(force, limit, kind == "norm", True, failed)
     assert got.tobytes() == want.tobytes()
     np.testing.assert_array_equal(got_sat, want_sat & ~failed)
+
+
+@pytest.mark.parametrize(
+    ("task", "formation"),
+    [(t, None) for t in sorted(TASKS)] + [("distance", triangulated(5))],  # N = 4, 5
+)
+def test_compiled_agent_rewards_are_bit_identical(task, formation, kernels):
+    """SharedPolicyVecEnv's per-agent rewards (local_reward β = 0.7; the numba backend's
+    formation_envs.cost_shares_numba) equal the numpy backend's under "hard" (failures, frozen
+    costs) across autoresets, as do its observations."""
+    out = {}
+    for backend in ("numpy", "numba"):
+        kw = {} if formation is None else {"formation": formation}
+        env = SharedPolicyVecEnv(
+            task, 4, seed=2, local_reward=0.7, conditions="hard", max_steps=9, backend=backend, **kw
+        )
+        rng = np.random.default_rng(0)
+        rows = [env.reset()]
+        for _ in range(20):
+            env.step_async(rng.uniform(-1, 1, (env.num_envs, env.config.dim)).astype(np.float32))
+            obs, rewards, dones, _ = env.step_wait()
+            rows += [obs, rewards, dones]
+        out[backend] = rows
+    _assert_same(out["numpy"], out["numba"])
+    first = out["numba"][2].reshape(4, -1)  # the first step's rewards, per copy and agent
+    assert (first.max(axis=1) > first.min(axis=1)).all()  # the agents' shares differ
