@@ -166,6 +166,11 @@ class Perturbations:
         self._no_active = np.ones((1, len(self.config.formation.constraints)), dtype=bool)
         self._no_failed = np.zeros((1, self.n), dtype=bool)
         self._pair_tables: tuple[Array, Array, Array] | None = None  # the numba infos' pairs
+        self._normal_draws = None  # the numba backend's compiled per-copy normal draws
+        if self.backend == "numba":
+            from formation_envs.rng_numba import NormalDraws
+
+            self._normal_draws = NormalDraws()
 
     # ---------------------------------------------------------------- reset
     def reset(self, idx: Array, rngs: Sequence[np.random.Generator], sim: FormationSim) -> None:
@@ -234,8 +239,9 @@ class Perturbations:
         size = self._gust_size + self._noise_size
         if size:
             draws = self._draws
-            for k, rng in enumerate(rngs):  # one draw per copy, from its own stream
-                rng.standard_normal(out=draws[k])
+            if self._normal_draws is None or not self._normal_draws.fill(rngs, draws):
+                for k, rng in enumerate(rngs):  # one draw per copy, from its own stream
+                    rng.standard_normal(out=draws[k])
             if self._gust_size:
                 a, b = self.ou
                 g = draws[:, : self._gust_size].reshape(self.gust.shape)
