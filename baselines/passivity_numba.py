@@ -20,25 +20,9 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from formation_envs.kernels_numba import KIND_CODES, floor_tiny  # the same type codes
+
 Array = np.ndarray
-
-#: The force terms the kernel implements, and their codes in its tables.
-KIND_CODES: dict[str, int] = {
-    "displacement": 0,
-    "distance": 1,
-    "bearing": 2,
-    "angle": 3,
-    "signed_area": 4,
-}
-_TINY = 1e-12  # as baselines.passivity
-
-
-@njit(cache=True, inline="always")
-def _floor(x: float) -> float:
-    """``np.maximum(x, TINY)``: NaN stays NaN."""
-    if x != x or x >= _TINY:
-        return x
-    return _TINY
 
 
 @njit(cache=True, inline="always")
@@ -75,7 +59,7 @@ def _row_force(x, offsets, codes, damping):
             tau = x[e] + damp * (0.0 + x[r1] * x[w1] + x[r1 + 1] * x[w1 + 1])
             t0, t1 = x[r1] * tau, x[r1 + 1] * tau
         elif code == 2:  # P_r/|r| (e + D^b P_r w/|r|)
-            n1 = _floor(np.sqrt(0.0 + x[r1] * x[r1] + x[r1 + 1] * x[r1 + 1]))
+            n1 = floor_tiny(np.sqrt(0.0 + x[r1] * x[r1] + x[r1 + 1] * x[r1 + 1]))
             s0, s1 = x[r1] / n1, x[r1 + 1] / n1
             sw = 0.0 + s0 * x[w1] + s1 * x[w1 + 1]
             g0 = x[e] + (damp * (x[w1] - s0 * sw)) / n1
@@ -93,8 +77,8 @@ def _row_force(x, offsets, codes, damping):
             else:
                 u0, u1, v0, v1 = -a0, -a1, b0 - a0, b1 - a1
                 du0, du1, dv0, dv1 = -da0, -da1, db0 - da0, db1 - da1
-            nu = _floor(np.sqrt(0.0 + u0 * u0 + u1 * u1))
-            nv = _floor(np.sqrt(0.0 + v0 * v0 + v1 * v1))
+            nu = floor_tiny(np.sqrt(0.0 + u0 * u0 + u1 * u1))
+            nv = floor_tiny(np.sqrt(0.0 + v0 * v0 + v1 * v1))
             su0, su1, sv0, sv1 = u0 / nu, u1 / nu, v0 / nv, v1 / nv
             c_uv = 0.0 + su0 * sv0 + su1 * sv1
             gu0, gu1 = (sv0 - su0 * c_uv) / nu, (sv1 - su1 * c_uv) / nu

@@ -342,6 +342,27 @@ def _sq_seq(x0: float, x1: float, x2: float, d: int) -> float:
     return (x0 * x0 + x1 * x1) + x2 * x2
 
 
+@njit(cache=True, inline="always")
+def floor_tiny(x: float) -> float:
+    """``np.maximum(x, TINY)``: NaN stays NaN."""
+    if x != x or x >= TINY:
+        return x
+    return TINY
+
+
+@njit(cache=True, inline="always")
+def pair_distance(q, b: int, i: int, j: int, d: int) -> float:
+    """|q_j − q_i| of copy b, as ``np.sqrt(einsum)`` of the difference gives it."""
+    return np.sqrt(
+        _sq(
+            q[b, j, 0] - q[b, i, 0],
+            q[b, j, 1] - q[b, i, 1],
+            q[b, j, 2] - q[b, i, 2] if d == 3 else 0.0,
+            d,
+        )
+    )
+
+
 @njit(cache=True)
 def _max(a: float, b: float) -> float:
     """``np.maximum``: NaN if either is NaN."""

@@ -21,18 +21,18 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from formation_envs.constraints import KINDS, TINY
-from formation_envs.kernels_numba import KIND_CODES, _max, _min, _pairwise, _sq
+from formation_envs.constraints import KINDS
+from formation_envs.kernels_numba import (
+    KIND_CODES,
+    _max,
+    _min,
+    _pairwise,
+    _sq,
+    floor_tiny,
+    pair_distance,
+)
 
 Array = np.ndarray
-
-
-@njit(cache=True, inline="always")
-def _floor(x: float) -> float:
-    """``np.maximum(x, TINY)``: NaN stays NaN."""
-    if x != x or x >= TINY:
-        return x
-    return TINY
 
 
 @njit(cache=True)
@@ -115,7 +115,7 @@ def _observe(
                 sq = 0.0
                 for c in range(d):
                     sq += r1[c] * r1[c]
-                nr = _floor(np.sqrt(sq))
+                nr = floor_tiny(np.sqrt(sq))
                 for c in range(d):
                     slot[o_err + c] = r1[c] / nr - target[r, c]
             elif code == 3:  # cos ∠(va, vb) − cos θ*, 2-D
@@ -123,8 +123,8 @@ def _observe(
                     a0, a1, b0, b1 = r1[0], r1[1], r2[0], r2[1]
                 else:
                     a0, a1, b0, b1 = -r1[0], -r1[1], r2[0] - r1[0], r2[1] - r1[1]
-                na = _floor(np.sqrt(0.0 + a0 * a0 + a1 * a1))
-                nb = _floor(np.sqrt(0.0 + b0 * b0 + b1 * b1))
+                na = floor_tiny(np.sqrt(0.0 + a0 * a0 + a1 * a1))
+                nb = floor_tiny(np.sqrt(0.0 + b0 * b0 + b1 * b1))
                 slot[o_err] = (0.0 + (a0 / na) * (b0 / nb) + (a1 / na) * (b1 / nb)) - target[r, 0]
             else:  # ½ r1 × r2 − A*, 2-D
                 slot[o_err] = 0.5 * (r1[0] * r2[1] - r1[1] * r2[0]) - target[r, 0]
@@ -236,33 +236,15 @@ def failure_infos(
                 if active[b, c] and pair_member[p, c]:
                     used = True
                     break
-            val = np.inf
-            if used:
-                i, j = sensing[p, 0], sensing[p, 1]
-                val = np.sqrt(
-                    _sq(
-                        q[b, j, 0] - q[b, i, 0],
-                        q[b, j, 1] - q[b, i, 1],
-                        q[b, j, 2] - q[b, i, 2] if d == 3 else 0.0,
-                        d,
-                    )
-                )
+            val = pair_distance(q, b, sensing[p, 0], sensing[p, 1], d) if used else np.inf
             best = val if p == 0 else _min(best, val)
         cdist[b] = best
         if removed:
             best = np.inf
             for p in range(all_pairs.shape[0]):
                 i, j = all_pairs[p, 0], all_pairs[p, 1]
-                val = np.inf
-                if not failed[b, i] and not failed[b, j]:
-                    val = np.sqrt(
-                        _sq(
-                            q[b, j, 0] - q[b, i, 0],
-                            q[b, j, 1] - q[b, i, 1],
-                            q[b, j, 2] - q[b, i, 2] if d == 3 else 0.0,
-                            d,
-                        )
-                    )
+                live = not failed[b, i] and not failed[b, j]
+                val = pair_distance(q, b, i, j, d) if live else np.inf
                 best = val if p == 0 else _min(best, val)
             mdist[b] = best
 
@@ -276,7 +258,7 @@ def _actuate(force, limit, by_norm, fails, failed, applied, sat):
             f2 = force[b, i, 2] if d == 3 else 0.0
             if by_norm:  # ũ = u · min(1, L / max(|u|, TINY)), saturated where |u| > L
                 norm = np.sqrt(_sq(f0, f1, f2, d))
-                scale = _min(1.0, limit / _max(norm, TINY))
+                scale = _min(1.0, limit / floor_tiny(norm))
                 for c in range(d):
                     applied[b, i, c] = force[b, i, c] * scale
                 hit = norm > limit
