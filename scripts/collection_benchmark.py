@@ -10,17 +10,22 @@ medians over the rounds are compared. The update's arithmetic is the same for ``
 
 * ``sb3``: ``stable_baselines3.PPO`` itself (SB3's own ``collect_rollouts``), one torch thread;
 * ``fast``: ``formation_rl.ppo.FastPPO``, train.py's learner, one torch thread;
-* ``fast-K``: ``FastPPO`` with K torch threads (``--threads K``).
+* ``fast-K``: ``FastPPO`` with K torch threads (``--threads K``);
+* ``fast-numpy``: ``FastPPO`` with every optional numba kernel off (``--numpy``:
+  ``FORMATION_ENVS_BACKEND=numpy`` for the env, the baseline and the normaliser), i.e. the
+  path of an install without the ``fast`` extra; the same numbers.
 
 Printed: per variant the median seconds of a rollout's collection and of its update, in
 microseconds per vec-step (B · N agent-steps) too, and their ratio to ``sb3``.
 
-Run:  python scripts/collection_benchmark.py [--rollouts 8] [--threads 2]
+Run:  python scripts/collection_benchmark.py [--rollouts 8] [--threads 2] [--numpy]
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
 import statistics
 import time
 from typing import Any
@@ -45,24 +50,45 @@ def build(learner: str) -> Any:
     return model
 
 
-def measure(rollouts: int, threads: int | None) -> dict[str, dict[str, float]]:
+@contextlib.contextmanager
+def numpy_only(on: bool):
+    """``FORMATION_ENVS_BACKEND=numpy`` inside (when ``on``): no optional numba kernel runs."""
+    from formation_envs.core import BACKEND_ENV
+
+    saved = os.environ.get(BACKEND_ENV)
+    if on:
+        os.environ[BACKEND_ENV] = "numpy"
+    try:
+        yield
+    finally:
+        if saved is None:
+            os.environ.pop(BACKEND_ENV, None)
+        else:
+            os.environ[BACKEND_ENV] = saved
+
+
+def measure(rollouts: int, threads: int | None, numpy: bool = False) -> dict[str, dict[str, float]]:
     """Median collection and update seconds per variant over ``rollouts`` interleaved rounds."""
     import torch
 
-    variants = {"sb3": (build("sb3"), 1), "fast": (build("fast"), 1)}
+    variants = {"sb3": (build("sb3"), 1, False), "fast": (build("fast"), 1, False)}
     if threads is not None:
-        variants[f"fast-{threads}"] = (build("fast"), threads)
+        variants[f"fast-{threads}"] = (build("fast"), threads, False)
+    if numpy:
+        with numpy_only(True):
+            variants["fast-numpy"] = (build("fast"), 1, True)
     times: dict[str, dict[str, list[float]]] = {k: {"collect": [], "update": []} for k in variants}
     names = list(variants)
     for r in range(rollouts):
         for name in names if r % 2 == 0 else names[::-1]:  # no variant always goes first
-            model, n_threads = variants[name]
+            model, n_threads, numpy_path = variants[name]
             torch.set_num_threads(n_threads)
             callback = model._init_callback(None)
-            t0 = time.perf_counter()
-            model.collect_rollouts(model.env, callback, model.rollout_buffer, model.n_steps)
-            t1 = time.perf_counter()
-            model.train()
+            with numpy_only(numpy_path):
+                t0 = time.perf_counter()
+                model.collect_rollouts(model.env, callback, model.rollout_buffer, model.n_steps)
+                t1 = time.perf_counter()
+                model.train()
             times[name]["collect"].append(t1 - t0)
             times[name]["update"].append(time.perf_counter() - t1)
     torch.set_num_threads(1)
@@ -98,10 +124,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--rollouts", type=int, default=8, help="interleaved rounds (default 8)")
     p.add_argument("--threads", type=int, default=None, help="also FastPPO with this many")
+    p.add_argument("--numpy", action="store_true", help="also FastPPO with the numba kernels off")
     args = p.parse_args(argv)
     if args.rollouts < 1 or (args.threads is not None and args.threads < 1):
         p.error("--rollouts and --threads must be positive integers")
-    res = measure(args.rollouts, args.threads)
+    res = measure(args.rollouts, args.threads, args.numpy)
     print(report(res, args.rollouts))
     return res
 
