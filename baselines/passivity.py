@@ -209,21 +209,16 @@ def _kernel_tables(layout: ObservationLayout, gains: Gains) -> tuple[Array, ...]
     """The numba kernel's tables (:mod:`baselines.passivity_numba`, the same numbers), or None
     where numpy computes u^f: numba not chosen (:func:`~formation_envs.core.numba_chosen`), a
     3-D layout, or a type whose term is not the built-in one."""
-    if layout.dim != 2 or any(FORCE_TERMS.get(k) is not _BUILT_IN.get(k) for k in layout.kinds):
-        return None
-    if not numba_chosen():
-        return None
-    key = (id(layout), id(gains))
-    hit = _LAST_TABLES.get(key)
-    if hit is None or hit[0] is not layout or hit[1] is not gains:  # hashing both costs more
-        if len(_LAST_TABLES) >= 64:
-            _LAST_TABLES.clear()
-        hit = _LAST_TABLES[key] = (layout, gains, _cached_tables(layout, gains))
-    return hit[2]
+    return _cached_tables(layout, gains) if _kernel_applies(layout) else None
 
 
-#: the tables of the last few (layout, gains) objects, by identity (they are kept alive here)
-_LAST_TABLES: dict[tuple[int, int], tuple] = {}
+def _kernel_applies(layout: ObservationLayout) -> bool:
+    """Whether the numba kernel computes u^f for ``layout`` (:func:`_kernel_tables`)."""
+    return (
+        layout.dim == 2
+        and all(FORCE_TERMS.get(k) is _BUILT_IN.get(k) for k in layout.kinds)
+        and numba_chosen()
+    )
 
 
 @functools.lru_cache(maxsize=32)
@@ -355,6 +350,7 @@ class PassivityController:
         sign = -1.0 if self.printed_sign else 1.0
         #: (±)D^r_i v* per agent (N, d), the first term of eq. (uv), as velocity_force has it
         self._nominal_drive = sign * self.friction[..., None] * self.target_velocity
+        self._tables: tuple[Array, ...] | None = None  # the numba kernel's, on first use
         self.agents = agents
         self._index = {a: k for k, a in enumerate(self.agents)}
         self.clip = bool(clip)
@@ -389,12 +385,13 @@ class PassivityController:
             raise ValueError(
                 f"observations must be shaped (..., {n}, {self.layout.size}), got {obs.shape}"
             )
-        tables = _kernel_tables(self.layout, self.gains) if friction is None and obs.size else None
-        if tables is not None:  # the same numbers in one compiled pass
-            from baselines import passivity_numba
+        if friction is None and obs.size and _kernel_applies(self.layout):
+            from baselines import passivity_numba  # the same numbers in one compiled pass
 
+            if self._tables is None:  # once per controller: its layout and gains are fixed
+                self._tables = _cached_tables(self.layout, self.gains)
             return passivity_numba.control(
-                obs, tables, self.layout.velocity_error.start, self._nominal_drive,
+                obs, self._tables, self.layout.velocity_error.start, self._nominal_drive,
                 self.gains.D_t, self.action_scale, self.bounds,
             )  # fmt: skip
         fr = self.friction if friction is None else friction

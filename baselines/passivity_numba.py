@@ -20,7 +20,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from formation_envs.kernels_numba import KIND_CODES, floor_tiny  # the same type codes
+from formation_envs.kernels_numba import KIND_CODES, _max, _min, floor_tiny  # one home
 
 Array = np.ndarray
 
@@ -127,19 +127,9 @@ def _control(obs, out, offsets, codes, damping, o_vel, drv, d_t, scale, low, hig
         if scale > 0.0:
             u0, u1 = u0 * scale, u1 * scale
         if clip:
-            u0 = _clip(u0, low[i, 0], high[i, 0])
-            u1 = _clip(u1, low[i, 1], high[i, 1])
+            u0 = _min(_max(u0, low[i, 0]), high[i, 0])  # np.clip: NaN stays NaN
+            u1 = _min(_max(u1, low[i, 1]), high[i, 1])
         out[row, 0], out[row, 1] = u0, u1
-
-
-@njit(cache=True, inline="always")
-def _clip(x: float, lo: float, hi: float) -> float:
-    """``np.clip(x, lo, hi)``: NaN stays NaN."""
-    if x < lo:
-        return lo
-    if x > hi:
-        return hi
-    return x
 
 
 def formation_force(obs: Array, offsets: Array, codes: Array, damping: Array) -> Array:
@@ -160,8 +150,9 @@ def control(
     scale: float | None,
     bounds: tuple[Array, Array] | None,
 ) -> Array:
-    """The controller's forces ``(..., N, 2)`` of float64 or float32 observations
-    ``(..., N, size)`` (:meth:`baselines.passivity.PassivityController.batch`)."""
+    """The controller's forces ``(..., N, 2)`` of float64 observations ``(..., N, size)``
+    (:meth:`baselines.passivity.PassivityController.batch`; float32 products would round
+    differently from numpy's float64 ones)."""
     flat = np.ascontiguousarray(obs).reshape(-1, obs.shape[-1])
     out = np.empty((flat.shape[0], 2))
     low, high = bounds if bounds is not None else (drv, drv)

@@ -423,7 +423,8 @@ class Perturbations:
         removed = self.cond.failure.mode == "removed"
         keys = ("hamiltonian", "formation_error", "velocity_error", "min_constraint_distance")
         ham, ferr, verr, cdist = (np.array(infos[k], dtype=np.float64) for k in keys)
-        mdist = np.array(infos["min_distance"], dtype=np.float64) if removed else ham
+        # the smallest distance changes only when failed agents are removed (else: unused)
+        mdist = np.array(infos["min_distance"], dtype=np.float64) if removed else np.empty(0)
         kernel.failure_infos(
             err, active, failed, any_failed, sim.q, sim.qdot, sim.target_velocity, sim.masses,
             self.energy_w, sensing, pair_member, all_pairs, removed, ham, ferr, verr, cdist, mdist,

@@ -36,7 +36,7 @@ Array = np.ndarray
 
 
 @njit(cache=True)
-def _observe(
+def observe(
     qm,
     vm,
     qdot,
@@ -149,7 +149,7 @@ def _observe(
 
 
 def plan(builder) -> tuple[Array, ...]:
-    """(rows, target, static) of :func:`_observe` for an ``ObservationBuilder`` whose types are
+    """(rows, target, static) of :func:`observe` for an ``ObservationBuilder`` whose types are
     all in :data:`formation_envs.perturbations.OBSERVE_KINDS` (codes 0 … 4 of
     :data:`formation_envs.kernels_numba.KIND_CODES`)."""
     inc = builder.inc
@@ -294,6 +294,3 @@ def actuate(
         sat,
     )
     return applied, sat
-
-
-observe = _observe

@@ -115,21 +115,23 @@ class NormalDraws:
         current = tuple(rngs)
         if current != self._rngs:  # by identity: Generators have no __eq__
             self._rngs = current
-            self._addresses = (
-                np.array([_state_address(r) for r in current], dtype=np.int64)
-                if usable(current)
-                else None
-            )
+            self._addresses = _addresses(current) if usable(current) else None
         if self._addresses is None or out.shape[0] != len(current) or out.dtype != np.float64:
             return False
         _fill(self._addresses, out, _KI, _WI, _FI)
         return True
 
 
-def _state_address(rng: np.random.Generator) -> int:
-    """The address of a PCG64's 128-bit (state, increment) pair (numpy's ``pcg64_state``
-    points to it first)."""
-    return ctypes.cast(rng.bit_generator.ctypes.state_address, ctypes.POINTER(ctypes.c_void_p))[0]
+def _addresses(rngs: Sequence[np.random.Generator]) -> Array:
+    """The address of each PCG64's 128-bit (state, increment) pair (numpy's ``pcg64_state``
+    points to it first), (B,) int64."""
+    return np.array(
+        [
+            ctypes.cast(r.bit_generator.ctypes.state_address, ctypes.POINTER(ctypes.c_void_p))[0]
+            for r in rngs
+        ],
+        dtype=np.int64,
+    )
 
 
 def usable(rngs: Sequence[np.random.Generator]) -> bool:
@@ -154,7 +156,7 @@ def self_check() -> bool:
         mine = [np.random.default_rng(s) for s in (1, 2, 3)]
         ref = [np.random.default_rng(s) for s in (1, 2, 3)]
         got = np.empty((3, 20000))
-        _fill(np.array([_state_address(r) for r in mine], dtype=np.int64), got, _KI, _WI, _FI)
+        _fill(_addresses(mine), got, _KI, _WI, _FI)
         want = np.stack([r.standard_normal(20000) for r in ref])
         same_states = all(
             a.bit_generator.state == b.bit_generator.state for a, b in zip(mine, ref, strict=True)

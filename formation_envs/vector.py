@@ -372,11 +372,11 @@ class _SharedPolicyVecEnv(_BatchedTask):
         if self._shares is None:
             return np.repeat(res.rewards, self.n_agents)
         eng, sim = self.engine, self.engine.sim
+        with np.errstate(invalid="ignore", over="ignore"):
+            step_reward = -self.config.dt * res.costs
         if sim.backend == "numba":  # the same numbers in one compiled pass
             from formation_envs import cost_shares_numba
 
-            with np.errstate(invalid="ignore", over="ignore"):
-                step_reward = -self.config.dt * res.costs
             return cost_shares_numba.agent_rewards(
                 sim.qdot, sim.target_velocity, sim.masses, eng.applied_force,
                 self._shares.energy_shares(sim.q, sim.constraint_errors()),
@@ -391,7 +391,6 @@ class _SharedPolicyVecEnv(_BatchedTask):
             sim.constraint_errors(),  # shared with the failure-aware infos of this state
         )
         with np.errstate(invalid="ignore", over="ignore"):
-            step_reward = -self.config.dt * res.costs
             per_agent = agent_rewards(res.rewards, step_reward, terms, self.local_reward)
         return per_agent.reshape(-1)
 
