@@ -653,7 +653,7 @@ class FormationSim:
         """:meth:`measure` by the numba kernel (the same numbers)."""
         if m.info_values is not None and obs_dtype is None:
             return
-        infos, obs, finite = self._kernels.measure(
+        infos, cerr, obs, finite = self._kernels.measure(
             self._kernel, self._q, self._qdot, self._masses, self._target_velocity, obs_dtype,
             self.threads,
         )  # fmt: skip
@@ -661,6 +661,8 @@ class FormationSim:
             h, f, v, d, c = infos
             memo = m.__dict__
             memo["hamiltonian"], memo["formation_error"], memo["distances"] = h, f, (v, d, c)
+            cerr.flags.writeable = False  # shared by every caller of this state
+            memo["constraint_errors"] = cerr
             m.info_values = {
                 "hamiltonian": h,
                 "formation_error": f,
@@ -684,7 +686,10 @@ class FormationSim:
         fused pass, run without observations if it has not run for this state)."""
         m = self._m
         if m.info_values is None:
-            self.measure(None)
+            if self._kernel is not None:
+                self._measure_numba(m, None)
+            else:
+                self.measure(None)
         return dict(m.info_values)
 
     def hamiltonian(self) -> Array:
@@ -706,8 +711,9 @@ class FormationSim:
 
     def constraint_errors(self) -> Array:
         """|e| per constraint in ``formation.constraints`` order, ``(B, C)``, read-only; computed
-        once per state (the failure-aware infos and the per-agent cost shares both use it)."""
-        return self._m.constraint_errors
+        once per state (the failure-aware infos and the per-agent cost shares both use it; with
+        the numba backend by its fused pass, the same numbers)."""
+        return self._measured().constraint_errors
 
     def min_constraint_distance(self) -> Array:
         """Smallest distance between two agents sharing a constraint, ``(B,)``: where bearings

@@ -73,7 +73,9 @@ class Plan:
     (incidence rows); ``slots`` (N·K, 3): other1, other2, error row of every slot and
     ``sign`` (N·K,) its error sign. Observation entry k of agent row (N·size) is
     ``src[plus[k]] − src[minus[k]]``, ``src`` = [0 | the static observation (``src0``) | q | q̇
-    | ξ | the signed error field of every slot (N·K·d)], x − 0 = x exactly.
+    | ξ | the signed error field of every slot (N·K·d)], x − 0 = x exactly. ``corder`` (M,):
+    the position in ``formation.constraints`` of every constraint of ``cons`` (where its |e|
+    goes in the (B, C) constraint errors).
     """
 
     meta: Array
@@ -91,6 +93,7 @@ class Plan:
     dyn: Array
     plus: Array
     minus: Array
+    corder: Array
 
     @property
     def size(self) -> int:
@@ -103,7 +106,7 @@ class Plan:
         return (
             self.meta, self.cons, self.ctarget, self.groups, self.gweight, self.pairs,
             self.rows, self.rvertex, self.rtarget, self.slots, self.sign, self.src0,
-            self.dyn, self.plus, self.minus,
+            self.dyn, self.plus, self.minus, self.corder,
         )  # fmt: skip
 
     @cached_property
@@ -191,6 +194,7 @@ class Plan:
             dyn=dyn,
             plus=plus,
             minus=minus,
+            corder=np.concatenate([formation._order[k] for k in formation.groups]).astype(np.int64),
         )
 
 
@@ -402,13 +406,16 @@ def _copies(
     dyn,
     plus,
     minus,
+    corder,
     obs,
     infos,
+    cerr,
     finite,
     want_obs,
 ):
     """Copies lo … hi − 1: infos[:, b] (H^cl, max |e|, max |ξ_i|, min distance, min
-    constraint distance) and, with ``want_obs``, obs[b] and finite[b]. One function body, no
+    constraint distance), cerr[b] (|e| per constraint, formation order: ``corder``) and, with
+    ``want_obs``, obs[b] and finite[b]. One function body, no
     per-copy call or view: numba counts references to every array a call or a view takes,
     atomically, which costs more than a copy's arithmetic."""
     n, m_all, d = q.shape[1], cons.shape[0], meta[_D]
@@ -475,6 +482,7 @@ def _copies(
                     mag = np.sqrt(_sq(err[m, 0], err[m, 1], err[m, 2], d))
                 else:
                     mag = abs(err[m, 0])
+                cerr[b, corder[m]] = mag
                 worst = mag if first else _max(worst, mag)
                 first = False
             # energy w_g Σ |e|² over the group's (M_g[, d]) errors, flattened row-major
@@ -591,8 +599,10 @@ def _measure_serial(
     dyn,
     plus,
     minus,
+    corder,
     obs,
     infos,
+    cerr,
     finite,
     want_obs,
 ):
@@ -618,8 +628,10 @@ def _measure_serial(
         dyn,
         plus,
         minus,
+        corder,
         obs,
         infos,
+        cerr,
         finite,
         want_obs,
     )
@@ -647,8 +659,10 @@ def _measure_parallel(
     dyn,
     plus,
     minus,
+    corder,
     obs,
     infos,
+    cerr,
     finite,
     want_obs,
 ):
@@ -677,8 +691,10 @@ def _measure_parallel(
             dyn,
             plus,
             minus,
+            corder,
             obs,
             infos,
+            cerr,
             finite,
             want_obs,
         )
@@ -692,23 +708,25 @@ def measure(
     target_velocity: Array,
     obs_dtype: np.dtype | type | None,
     threads: int,
-) -> tuple[Array, Array | None, Array | None]:
+) -> tuple[Array, Array, Array | None, Array | None]:
     """The fused pass of B copies (C-contiguous float64 arrays): ``infos`` (5, B) in
-    :data:`~formation_envs.core.MEASURED_KEYS` order and, unless ``obs_dtype`` is None, the
-    observations (B, N, size) and per-copy finiteness (B,)."""
+    :data:`~formation_envs.core.MEASURED_KEYS` order, |e| per constraint (B, C) in
+    ``formation.constraints`` order (``Formation.constraint_errors``' numbers) and, unless
+    ``obs_dtype`` is None, the observations (B, N, size) and per-copy finiteness (B,)."""
     bsz, n = q.shape[0], q.shape[1]
     infos = np.empty((5, bsz))
+    cerr = np.empty((bsz, plan.corder.shape[0]))
     if obs_dtype is None:
         obs, finite = plan.no_obs
     else:
         obs = np.empty((bsz, n, plan.size), obs_dtype)
         finite = np.empty(bsz, np.bool_)
-    args = (q, qdot, masses, target_velocity, *plan.tables, obs, infos, finite)
+    args = (q, qdot, masses, target_velocity, *plan.tables, obs, infos, cerr, finite)
     if bsz >= PARALLEL_MIN_COPIES and threads > 1:
         numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
         _measure_parallel(threads * CHUNKS_PER_THREAD, *args, obs_dtype is not None)
     else:
         _measure_serial(*args, obs_dtype is not None)
     if obs_dtype is None:
-        return infos, None, None
-    return infos, obs, finite
+        return infos, cerr, None, None
+    return infos, cerr, obs, finite

@@ -4,8 +4,10 @@
 zeroes (failure) the commanded forces, holds the disturbance, draws the plant parameters, keeps
 the delay buffer, builds the perturbed observations and the failure-aware infos. The kernels
 are pure, batched functions; the equations are in the :mod:`formation_envs.conditions`
-docstring and docs/conditions.md. With the simulator's numba backend the observations and the
-failure-aware infos come from :mod:`formation_envs.perturbations_numba` (the same numbers).
+docstring and docs/conditions.md. With the simulator's numba backend the observations, the
+actuators, the per-step gust and delay updates and the condition infos (the failed agents, the
+active constraints and the failure-aware values in one call, from the constraint errors of the
+simulator's fused pass) come from :mod:`formation_envs.perturbations_numba` (the same numbers).
 """
 
 from __future__ import annotations
@@ -36,6 +38,20 @@ _TINY = 1e-12
 # (the same reductions, so the same bits; a step runs several on (B,) and (B, C) arrays)
 _sum, _max, _min = np.add.reduce, np.maximum.reduce, np.minimum.reduce
 _or, _and = np.logical_or.reduce, np.logical_and.reduce  # x.any(axis) / x.all(axis)
+
+_NUMBA = None  # formation_envs.perturbations_numba, once the numba backend asks for it
+
+
+def _numba_kernels():
+    """:mod:`formation_envs.perturbations_numba` (imported on first use: it imports numba; a
+    module global, as an import statement inside a per-step method costs a microsecond)."""
+    global _NUMBA
+    if _NUMBA is None:
+        from formation_envs import perturbations_numba
+
+        _NUMBA = perturbations_numba
+    return _NUMBA
+
 
 # --------------------------------------------------------------------------------------------
 # Batched kernels
@@ -97,6 +113,10 @@ class Perturbations:
         b, n, d = num_envs, f.n_agents, f.dim
         self.num_envs, self.n, self.d = b, n, d
         cond = self.cond
+        # the conditions' switches, read every step (plain attributes: Conditions' are properties)
+        self._fails, self._saturates = cond.fails, cond.saturates
+        self._disturbed, self._delayed = cond.disturbed, cond.delayed
+        self._removed = cond.fails and cond.failure.mode == "removed"
         self.wind = cond.wind_vector(d)
         self.ou = ou_coefficients(config.dt, cond.gust_tau, cond.gust_std)
         self.gust = np.zeros((b, n, d))
@@ -131,6 +151,7 @@ class Perturbations:
         self._agents = np.arange(n)[None, :]
         self._failed_cache: tuple[bytes, Array] | None = None
         self._active_cache: tuple[Array, Array] | None = None  # (failed() array, its active)
+        self._masked_cache: tuple[Array, bool] | None = None  # (failed() array, any failed)
         self.energy_w = constraint_energy_weights(f)
         pairs = f.sensing_pairs
         self._pair_member = np.zeros((len(pairs), len(f.constraints)), dtype=bool)
@@ -165,6 +186,7 @@ class Perturbations:
         self._observe_kernel = set(self.config.formation.kinds) <= set(OBSERVE_KINDS)
         self._no_active = np.ones((1, len(self.config.formation.constraints)), dtype=bool)
         self._no_failed = np.zeros((1, self.n), dtype=bool)
+        self._no_field = np.empty((0, self.n, self.d))  # the numba advance's "no such output"
         self._pair_tables: tuple[Array, Array, Array] | None = None  # the numba infos' pairs
         self._normal_draws = None  # the numba backend's compiled per-copy normal draws
         if self.backend == "numba":
@@ -192,7 +214,7 @@ class Perturbations:
                 self.gust[k] = cond.gust_std * rng.standard_normal((n, self.d))
             if self._noise_size:
                 self._noise[k] = rng.standard_normal(self._noise_size)
-        self._failed_cache = None
+        self._failed_cache = self._active_cache = self._masked_cache = None
         if cond.disturbed:
             self.disturbance[idx] = self.wind + self.gust[idx]
         if cond.delayed:
@@ -200,10 +222,14 @@ class Perturbations:
             self._v_hist[:, idx] = sim.qdot[idx]
 
     # ---------------------------------------------------------------- step
+    def _failed_key(self, steps: Array) -> bytes:
+        """What :meth:`failed` depends on: the steps and every copy's failure agent and step."""
+        return steps.tobytes() + self.fail_agent.tobytes() + self.fail_step.tobytes()
+
     def failed(self, steps: Array) -> Array:
         """(B, N) bool: agent i of copy b has failed by step ``steps[b]`` (read-only: a step
         asks several times for the same steps, and gets the same array)."""
-        key = steps.tobytes() + self.fail_agent.tobytes() + self.fail_step.tobytes()
+        key = self._failed_key(steps)
         cache = self._failed_cache
         if cache is not None and cache[0] == key:
             return cache[1]
@@ -216,12 +242,11 @@ class Perturbations:
     def actuate(self, force: Array, steps: Array) -> tuple[Array, Array]:
         """Applied force ũ (B, N, d) from the commanded one, and which agents saturated."""
         cond = self.cond
-        if self.backend == "numba" and cond.saturates:
-            from formation_envs import perturbations_numba as kernel
-
-            failed = self.failed(steps) if cond.fails else self._no_failed
-            return kernel.actuate(
-                force, cond.force_limit, cond.force_limit_kind == "norm", cond.fails, failed
+        if self.backend == "numba" and self._saturates:
+            fails = self._fails
+            failed = self.failed(steps) if fails else self._no_failed
+            return _numba_kernels().actuate(
+                force, cond.force_limit, cond.force_limit_kind == "norm", fails, failed
             )
         if cond.saturates:
             applied, sat = saturate(force, cond.force_limit, cond.force_limit_kind)
@@ -236,17 +261,19 @@ class Perturbations:
     def advance(self, sim: FormationSim, rngs: Sequence[np.random.Generator]) -> None:
         """After a plant step: gust OU update, delay buffer push, fresh observation noise."""
         cond = self.cond
-        size = self._gust_size + self._noise_size
-        if size:
-            draws = self._draws
+        draws = self._draws
+        if self._gust_size + self._noise_size:
             if self._normal_draws is None or not self._normal_draws.fill(rngs, draws):
                 for k, rng in enumerate(rngs):  # one draw per copy, from its own stream
                     rng.standard_normal(out=draws[k])
-            if self._gust_size:
-                a, b = self.ou
-                g = draws[:, : self._gust_size].reshape(self.gust.shape)
-                self.gust = a * self.gust + b * g
             self._noise = draws[:, self._gust_size :]
+        if self.backend == "numba":
+            self._advance_numba(sim, draws)
+            return
+        if self._gust_size:
+            a, b = self.ou
+            g = draws[:, : self._gust_size].reshape(self.gust.shape)
+            self.gust = a * self.gust + b * g
         if cond.disturbed:
             self.disturbance = self.wind + self.gust
         if cond.delayed:
@@ -254,10 +281,28 @@ class Perturbations:
             self._q_hist[self._head] = sim.q
             self._v_hist[self._head] = sim.qdot
 
+    def _advance_numba(self, sim: FormationSim, draws: Array) -> None:
+        """:meth:`advance`'s gust update, disturbance and delay push in one compiled call (the
+        same numbers; new gust and disturbance arrays, as the numpy path makes)."""
+        gusty, disturbed, delayed = self._gust_size > 0, self._disturbed, self._delayed
+        gust = np.empty_like(self.gust) if gusty else self._no_field
+        dist = np.empty_like(self.disturbance) if disturbed else self._no_field
+        if delayed:
+            self._head = (self._head + 1) % len(self._q_hist)
+        a, b = self.ou
+        _numba_kernels().advance(
+            self.gust, draws, a, b, self.wind, gust, dist, sim._q, sim._qdot, self._q_hist,
+            self._v_hist, self._head, delayed,
+        )  # fmt: skip
+        if gusty:
+            self.gust = gust
+        if disturbed:
+            self.disturbance = dist
+
     # ---------------------------------------------------------------- measurements
     def measured_state(self, sim: FormationSim) -> tuple[Array, Array]:
         """The (q, q̇) the relative measurements come from: k steps old with a delay."""
-        if not self.cond.delayed:
+        if not self._delayed:
             return sim.q, sim.qdot
         old = (self._head + 1) % (self.cond.delay_steps + 1)  # the oldest entry = k steps ago
         return self._q_hist[old], self._v_hist[old]
@@ -271,22 +316,20 @@ class Perturbations:
         return self._observe_numpy(sim, steps).astype(dtype, copy=False)
 
     def _observe_numba(self, sim: FormationSim, steps: Array, dtype: type) -> Array:
-        from formation_envs import perturbations_numba as kernel
-
+        kernel = _numba_kernels()
         cond = self.cond
         if self._kernel_plan is None:
             self._kernel_plan = (*kernel.plan(self.builder), kernel.offsets(self.builder.layout))
         rows, target, static, offs = self._kernel_plan
         qm, vm = self.measured_state(sim)
-        failed = self.failed(steps) if cond.fails else None
-        masked = failed is not None and bool(_or(failed, axis=None))
+        failed = self.failed(steps) if self._fails else None
+        masked = failed is not None and self._any_failed(failed)
         active = self.active(failed) if masked else self._no_active
-        out = np.empty((sim.q.shape[0], self.n, self.builder.layout.size), dtype)
+        out = np.empty((sim.num_envs, self.n, self.builder.layout.size), dtype)
         kernel.observe(
-            qm, vm, sim.qdot, sim.target_velocity, self._noise, cond.obs_noise_std, cond.noisy,
+            qm, vm, sim._qdot, sim._target_velocity, self._noise, cond.obs_noise_std, cond.noisy,
             rows, target, self._pair1, self._pair2, self.n_pairs, static, offs,
-            active, masked, failed if masked else self._no_failed,
-            cond.fails and cond.failure.mode == "removed", out,
+            active, masked, failed if masked else self._no_failed, self._removed, out,
         )  # fmt: skip
         return out
 
@@ -343,6 +386,13 @@ class Perturbations:
         return obs
 
     # ---------------------------------------------------------------- failure-aware metrics
+    def _any_failed(self, failed: Array) -> bool:
+        """Whether some agent of some copy has failed (``failed``: :meth:`failed`'s array)."""
+        cache = self._masked_cache
+        if cache is not None and cache[0] is failed:
+            return cache[1]
+        return bool(_or(failed, axis=None))
+
     def active(self, failed: Array) -> Array:
         """(B, C) bool: constraints none of whose members has failed."""
         cache = self._active_cache
@@ -358,6 +408,9 @@ class Perturbations:
         self, infos: dict[str, Array], sim: FormationSim, steps: Array, sat: Array
     ) -> None:
         """Replace the info quantities by their failure-aware values; add the condition keys."""
+        if self.backend == "numba" and (self._fails or self._saturates):
+            self._update_infos_numba(infos, sim, steps, sat)
+            return
         cond = self.cond
         if cond.saturates:
             # sat.mean(axis=1): the float64 count over N (how np.mean averages booleans)
@@ -401,18 +454,12 @@ class Perturbations:
             # np.where(any_failed, val, old) is val itself when every copy has a failure
             infos[key] = val if every and val.dtype == old.dtype else np.where(any_failed, val, old)
 
-    def _failure_infos_numba(
-        self,
-        infos: dict[str, Array],
-        sim: FormationSim,
-        failed: Array,
-        any_failed: Array,
-        active: Array,
-        err: Array,
+    def _update_infos_numba(
+        self, infos: dict[str, Array], sim: FormationSim, steps: Array, sat: Array
     ) -> None:
-        """:meth:`update_infos`' failure-aware values by the numba kernel (the same numbers)."""
-        from formation_envs import perturbations_numba as kernel
-
+        """:meth:`update_infos` by one call of the numba kernel (the same numbers); the failed
+        agents and the active constraints it finds are what :meth:`failed` and :meth:`active`
+        return for these steps (the observations ask next)."""
         if self._pair_tables is None:
             self._pair_tables = (
                 np.ascontiguousarray(np.stack(self._sensing, axis=1), dtype=np.int64),
@@ -420,19 +467,35 @@ class Perturbations:
                 np.ascontiguousarray(np.stack(self._all_pairs, axis=1), dtype=np.int64),
             )
         sensing, pair_member, all_pairs = self._pair_tables
-        removed = self.cond.failure.mode == "removed"
-        keys = ("hamiltonian", "formation_error", "velocity_error", "min_constraint_distance")
-        ham, ferr, verr, cdist = (np.array(infos[k], dtype=np.float64) for k in keys)
-        # the smallest distance changes only when failed agents are removed (else: unused)
-        mdist = np.array(infos["min_distance"], dtype=np.float64) if removed else np.empty(0)
-        kernel.failure_infos(
-            err, active, failed, any_failed, sim.q, sim.qdot, sim.target_velocity, sim.masses,
-            self.energy_w, sensing, pair_member, all_pairs, removed, ham, ferr, verr, cdist, mdist,
+        bsz, n = self.num_envs, self.n
+        fails, removed = self._fails, self._removed
+        key = self._failed_key(steps) if fails else b""
+        failed = np.empty((bsz, n), dtype=np.bool_)
+        active = np.empty((bsz, self.member.shape[0]), dtype=np.bool_)
+        any_failed = np.empty(bsz, dtype=np.bool_)
+        out = np.empty((7, bsz))
+        some = _numba_kernels().step_infos(
+            steps, self.fail_agent, self.fail_step, self.member, sat, sim.constraint_errors(),
+            sim._q, sim._qdot, sim._target_velocity, sim._masses, self.energy_w, sensing,
+            pair_member, all_pairs, removed, infos["hamiltonian"], infos["formation_error"],
+            infos["velocity_error"], infos["min_distance"], infos["min_constraint_distance"],
+            failed, active, any_failed, out,
         )  # fmt: skip
-        infos.update(hamiltonian=ham, formation_error=ferr, velocity_error=verr)
-        infos["min_constraint_distance"] = cdist
-        if removed:
-            infos["min_distance"] = mdist
+        if self._saturates:
+            infos["saturation"] = out[6]
+        if not fails:
+            return
+        failed.flags.writeable = False
+        active.flags.writeable = False
+        self._failed_cache = (key, failed)
+        self._active_cache = (failed, active)
+        self._masked_cache = (failed, some)
+        infos["failed_agent"] = out[5]
+        if some:
+            infos["hamiltonian"], infos["formation_error"] = out[0], out[1]
+            infos["velocity_error"], infos["min_constraint_distance"] = out[2], out[4]
+            if removed:  # the smallest distance changes only when failed agents are removed
+                infos["min_distance"] = out[3]
 
     @staticmethod
     def _pair_dist(q: Array, pairs: tuple[Array, Array]) -> Array:

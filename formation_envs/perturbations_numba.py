@@ -1,8 +1,10 @@
 """The optional numba fast path of the conditions (:mod:`formation_envs.perturbations`; the
 simulator's ``backend="numba"``, ``pip install 'formation-envs[fast]'``): the delayed, noisy,
-failure-masked observations of B copies (:func:`observe`), the failure-aware infos
-(:func:`failure_infos`) and the saturated, failure-zeroed forces (:func:`actuate`), each in one
-compiled call.
+failure-masked observations of B copies (:func:`observe`), the per-step condition infos
+(:func:`step_infos`: failed agents, active constraints, failed agent, saturation and the
+failure-aware infos of :func:`failure_infos`), the saturated, failure-zeroed forces
+(:func:`actuate`) and the gust, disturbance and delay-buffer update (:func:`advance`), each in
+one compiled call.
 
 The numpy code of :mod:`formation_envs.perturbations` stays the reference: this module repeats
 its arithmetic operation by operation (no ``fastmath``, no FMA contraction), so the results are
@@ -294,3 +296,100 @@ def actuate(
         sat,
     )
     return applied, sat
+
+
+@njit(cache=True)
+def step_infos(
+    steps,
+    fail_agent,
+    fail_step,
+    member,
+    sat,
+    err,
+    q,
+    qdot,
+    vstar,
+    masses,
+    energy_w,
+    sensing,
+    pair_member,
+    all_pairs,
+    removed,
+    ham0,
+    ferr0,
+    verr0,
+    mdist0,
+    cdist0,
+    failed,
+    active,
+    any_failed,
+    out,
+):
+    """The conditions' per-step infos of :meth:`Perturbations.update_infos
+    <formation_envs.perturbations.Perturbations.update_infos>` in one call; returns whether
+    some copy has a failed agent.
+
+    ``failed`` (B, N): agent i = ``fail_agent[b]`` from step ``fail_step[b]`` on (k ≥ k_f),
+    ``any_failed`` (B,), ``active`` (B, C): no member (``member`` (C, N) bool) has failed;
+    ``out`` (7, B): the failure-aware H^cl, max |e|, max |ξ_i|, min distance (changed only
+    when ``removed``), min constraint distance (:func:`failure_infos`; the fused pass's
+    ``ham0`` … ``cdist0`` where no agent has failed), then the failed agent (−1 before the
+    failure) and the fraction of saturated agents Σ_i sat_i / N (``sat`` (B, N) bool)."""
+    bsz, n = failed.shape
+    n_con = member.shape[0]
+    some = False
+    for b in range(bsz):
+        k_f, agent = fail_step[b], fail_agent[b]
+        hit = False
+        for i in range(n):
+            f = i == agent and steps[b] >= k_f
+            failed[b, i] = f
+            hit = hit or f
+        any_failed[b] = hit
+        some = some or hit
+        for c in range(n_con):
+            ok = True
+            if hit:
+                for i in range(n):
+                    if member[c, i] and failed[b, i]:
+                        ok = False
+            active[b, c] = ok
+        out[0, b], out[1, b], out[2, b] = ham0[b], ferr0[b], verr0[b]
+        out[3, b], out[4, b] = mdist0[b], cdist0[b]
+        out[5, b] = float(agent) if hit else -1.0
+        count = 0
+        for i in range(n):
+            if sat[b, i]:
+                count += 1
+        out[6, b] = float(count) / n
+    if some:
+        failure_infos(
+            err, active, failed, any_failed, q, qdot, vstar, masses, energy_w, sensing,
+            pair_member, all_pairs, removed, out[0], out[1], out[2], out[4], out[3],
+        )  # fmt: skip
+    return some
+
+
+@njit(cache=True)
+def advance(
+    gust, draws, a, b_ou, wind, gust_out, disturbance, q, qdot, q_hist, v_hist, head, delayed
+):
+    """After a plant step: the OU gusts g⁺ = a g + b n (n: the first N·d entries of each
+    copy's ``draws`` row) into ``gust_out`` (unless it is empty: no gusts), the disturbance
+    w + g⁺ into ``disturbance`` (unless empty), and with ``delayed`` q, q̇ into entry ``head``
+    of the delay buffers ``q_hist``, ``v_hist`` (k + 1, B, N, d)."""
+    bsz, n, d = q.shape
+    gusty = gust_out.shape[0] > 0
+    disturbed = disturbance.shape[0] > 0
+    for b in range(bsz):
+        for i in range(n):
+            for c in range(d):
+                g = gust[b, i, c]
+                if gusty:
+                    g = a * g + b_ou * draws[b, i * d + c]
+                    gust_out[b, i, c] = g
+                if disturbed:
+                    disturbance[b, i, c] = wind[c] + g
+                if delayed:
+                    q_hist[head, b, i, c] = q[b, i, c]
+                    v_hist[head, b, i, c] = qdot[b, i, c]

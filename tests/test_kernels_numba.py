@@ -13,7 +13,7 @@ import pytest
 from test_engine import record_run
 
 from formation_envs import TASKS, Bearing, Displacement, Distance, Formation, core
-from formation_envs.conditions import BENCHMARK_CONDITIONS
+from formation_envs.conditions import BENCHMARK_CONDITIONS, Conditions, Failure
 from formation_envs.config import make_config
 from formation_envs.core import BACKEND_ENV, MEASURED_KEYS, FormationSim, resolve_backend
 from formation_envs.engine import Engine
@@ -307,3 +307,182 @@ def test_compiled_agent_rewards_are_bit_identical(task, formation, kernels):
     _assert_same(out["numpy"], out["numba"])
     first = out["numba"][2].reshape(4, -1)  # the first step's rewards, per copy and agent
     assert (first.max(axis=1) > first.min(axis=1)).all()  # the agents' shares differ
+
+
+def _broken(q: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """``q`` with non-finite and degenerate copies: NaN, ±inf, positions whose squares and
+    products overflow (1e200), all agents at one point (zero edges: bearings and angles at the
+    TINY floor), two agents together."""
+    q = q.copy()
+    n, d = q.shape[1:]
+    q[0, 0] = np.nan
+    q[1, 1, 0] = np.inf
+    q[2, 0, d - 1] = -np.inf
+    q[3] = 1e200 * rng.normal(size=(n, d))
+    q[4] = 0.0
+    q[5, 1] = q[5, 0]
+    return q
+
+
+@pytest.mark.parametrize(("name", "formation"), _formations(), ids=[c[0] for c in _formations()])
+def test_fused_pass_constraint_errors_are_bit_identical(name, formation, kernels):
+    """|e| per constraint from the numba fused pass (FormationSim.constraint_errors on the
+    numba backend: no numpy recomputation) equals Formation.constraint_errors byte for byte,
+    NaN payloads included: every task, 3-D, large N; random, non-finite and degenerate
+    states; 1 and 3 threads; a pass with or without observations; read-only, computed once."""
+    bsz, n, d = 23, formation.n_agents, formation.dim
+    rng = np.random.default_rng(len(name))
+    q = np.asarray(formation.reference_positions) + 0.3 * rng.normal(size=(bsz, n, d))
+    q = _broken(q, rng)
+    with np.errstate(all="ignore"):
+        want = formation.constraint_errors(q)
+    assert want.shape == (bsz, len(formation.constraints))
+    assert np.isnan(want).any()  # (and ±inf for the types whose errors overflow)
+    for threads, obs_dtype in ((1, None), (1, np.float32), (3, None), (3, np.float64)):
+        sim = FormationSim(
+            formation, np.ones((bsz, n)), np.zeros((bsz, n)), np.zeros((bsz, d)), 0.05,
+            threads=threads, backend="numba",
+        )  # fmt: skip
+        sim.set_state(q, rng.normal(size=(bsz, n, d)))
+        if obs_dtype is not None:
+            sim.measure(obs_dtype)
+        got = sim.constraint_errors()
+        assert got.dtype == want.dtype and got.tobytes() == want.tobytes(), (threads, obs_dtype)
+        assert not got.flags.writeable
+        assert sim.constraint_errors() is got  # once per state
+        sim.set_state(q[::-1], np.zeros((bsz, n, d)))  # a new state: a new pass
+        with np.errstate(all="ignore"):
+            assert (
+                sim.constraint_errors().tobytes() == formation.constraint_errors(q[::-1]).tobytes()
+            )
+
+
+def _failure_engines(task, formation, cond, bsz=6, seed=5):
+    """A numpy and a numba Engine of one configuration, reset alike, in the same random
+    state."""
+    cfg = make_config(task, formation=formation, max_steps=50, conditions=cond)
+    engines = [Engine(cfg, bsz, threads=1, backend=b) for b in ("numpy", "numba")]
+    rng = np.random.default_rng(seed)
+    n, d = cfg.n_agents, cfg.dim
+    q = np.asarray(cfg.formation.reference_positions) + 0.2 * rng.normal(size=(bsz, n, d))
+    qdot = rng.normal(size=(bsz, n, d))
+    sat = rng.random((bsz, n)) < 0.4
+    for eng in engines:
+        for c in range(bsz):
+            eng.seed(seed + c, c)
+        eng.reset()
+        eng.sim.set_state(q, qdot)
+        eng.saturated = sat.copy()
+    return engines
+
+
+def _assert_infos_same(want: dict, got: dict) -> None:
+    assert list(want) == list(got)
+    for key in want:
+        a, b = np.asarray(want[key]), np.asarray(got[key])
+        assert a.dtype == b.dtype and a.tobytes() == b.tobytes(), key
+
+
+@pytest.mark.parametrize("mode", FAILURE_MODES)
+@pytest.mark.parametrize(
+    ("task", "formation"),
+    [(t, None) for t in sorted(TASKS)] + [("heterogeneous", c[1]) for c in _formations()[5:]],
+    ids=[*sorted(TASKS), *(c[0] for c in _formations()[5:])],
+)
+def test_compiled_failure_infos_before_and_after_the_failure_step(task, formation, mode, kernels):
+    """The numba backend's per-step condition infos (perturbations_numba.step_infos: the
+    failed agents, active constraints, failed_agent, saturation and the failure-aware H^cl,
+    errors and distances in one call) equal the numpy path's byte for byte when no copy, some
+    copies (one exactly at its failure step k_f, one at k_f − 1) and every copy has failed;
+    failed() and active() then return what the kernel found, and the observations that use
+    them equal the numpy path's."""
+    cond = Conditions(
+        force_limit=2.0, obs_noise_std=0.05, failure=Failure(agent=None, time=None, mode=mode)
+    )
+    engines = _failure_engines(task, formation, cond)
+    bsz, n = engines[0].num_envs, engines[0].config.n_agents
+    fail_agent = np.arange(bsz) % n
+    fail_step = np.array([3, 4, 5, 5, 6, 10])
+    for eng in engines:
+        eng.perturb.fail_agent[:] = fail_agent
+        eng.perturb.fail_step[:] = fail_step
+    for k in (0, 4, 5, 9, 10, 12):  # none; copies 0, 1; 0 … 3 (2, 3 at k_f); 0 … 4; all
+        infos, obs, failed = [], [], []
+        for eng in engines:
+            eng.steps[:] = k
+            eng.sim.set_state(eng.sim.q, eng.sim.qdot)  # a new state: a new fused pass
+            infos.append(eng.infos(np.arange(bsz, dtype=float)))
+            obs.append(eng.perturb.observe(eng.sim, eng.steps, np.float32))
+            failed.append(eng.perturb.failed(eng.steps))
+        _assert_infos_same(*infos)
+        np.testing.assert_array_equal(
+            infos[1]["failed_agent"], np.where(k >= fail_step, fail_agent, -1)
+        )
+        assert obs[0].tobytes() == obs[1].tobytes()
+        expect = (np.arange(n) == fail_agent[:, None]) & (k >= fail_step)[:, None]
+        for f in failed:
+            np.testing.assert_array_equal(f, expect)
+            assert not f.flags.writeable
+        pert = engines[1].perturb
+        np.testing.assert_array_equal(pert.active(failed[1]), engines[0].perturb.active(failed[0]))
+    # a failure step written after the infos: failed() sees it (its cache key has it)
+    engines[1].perturb.fail_step[:] = 0
+    assert engines[1].perturb.failed(engines[1].steps).sum() == bsz
+
+
+@pytest.mark.parametrize(
+    "cond",
+    [
+        Conditions(force_limit=2.0),  # saturation alone: no failure keys
+        Conditions(failure=Failure(agent=1, time=0.0, mode="removed")),  # failure alone
+        Conditions(force_limit=1.0, force_limit_kind="box", failure=Failure(agent=0, time=0.2)),
+    ],
+    ids=["saturation", "failure", "both"],
+)
+def test_compiled_condition_infos_of_one_condition(cond, kernels):
+    """step_infos with only one of saturation and failure on, at several steps: the same
+    keys and bytes as the numpy path's."""
+    engines = _failure_engines("distance", None, cond, bsz=4)
+    for k in (0, 3, 8):
+        infos = []
+        for eng in engines:
+            eng.steps[:] = k
+            eng.sim.set_state(eng.sim.q, eng.sim.qdot)
+            infos.append(eng.infos())
+        _assert_infos_same(*infos)
+        assert ("saturation" in infos[1]) == cond.saturates
+        assert ("failed_agent" in infos[1]) == cond.fails
+
+
+@pytest.mark.parametrize(
+    "cond",
+    [
+        Conditions(wind=(0.3, -0.1), gust_std=0.2, delay_steps=2, obs_noise_std=0.05),
+        Conditions(wind=(0.3, 0.0)),  # a constant disturbance, no gust draws
+        Conditions(gust_std=0.4, gust_tau=0.3),  # gusts, no wind, no noise
+        Conditions(delay_steps=1),  # the delay buffer alone
+        Conditions(obs_noise_std=0.1),  # draws for the noise only
+    ],
+    ids=["all", "wind", "gusts", "delay", "noise"],
+)
+def test_compiled_advance_equals_numpy(cond, kernels):
+    """perturbations_numba.advance (the OU gusts g ← a g + b n, the disturbance w + g and
+    the delay buffer push) leaves the gusts, the disturbance and the delay buffers as the
+    numpy path does, byte for byte, step after step; the gusts and the disturbance are new
+    arrays each step (as numpy makes them), never written in place."""
+    engines = _failure_engines("distance", None, cond, bsz=5)
+    rng = np.random.default_rng(0)
+    for _ in range(7):
+        force = rng.uniform(-3, 3, (5, 4, 2))
+        old = [(e.perturb.gust, e.perturb.disturbance) for e in engines]
+        olds = [(g.copy(), w.copy()) for g, w in old]
+        for eng in engines:
+            eng.step(force)
+        a, b = (e.perturb for e in engines)
+        assert a.gust.tobytes() == b.gust.tobytes()
+        assert a.disturbance.tobytes() == b.disturbance.tobytes()
+        assert a._q_hist.tobytes() == b._q_hist.tobytes() and a._head == b._head
+        assert a._v_hist.tobytes() == b._v_hist.tobytes()
+        assert a._noise.tobytes() == b._noise.tobytes()
+        g, w = old[1]
+        assert g.tobytes() == olds[1][0].tobytes() and w.tobytes() == olds[1][1].tobytes()
