@@ -174,10 +174,10 @@ def check_unit_action(action: Array, what: str = "action") -> Array:
     a = np.asarray(action, dtype=float)
     bad = ~np.isfinite(a)
     if bad.any():
-        raise ValueError(f"{what} is not finite at index {tuple(np.argwhere(bad)[0])}")
+        raise ValueError(f"{what} is not finite at index {tuple(np.argwhere(bad)[0].tolist())}")
     over = np.abs(a) > 1.0 + 1e-6
     if over.any():
-        idx = tuple(np.argwhere(over)[0])
+        idx = tuple(np.argwhere(over)[0].tolist())
         raise ValueError(f"{what} = {a[idx]} at index {idx} is outside the unit box [−1, 1]")
     return a
 
