@@ -10,6 +10,8 @@ medians over the rounds are compared. The update's arithmetic is the same for ``
 
 * ``sb3``: ``stable_baselines3.PPO`` itself (SB3's own ``collect_rollouts``), one torch thread;
 * ``fast``: ``formation_rl.ppo.FastPPO``, train.py's learner, one torch thread;
+* ``fast-exact``: ``FastPPO(exact_rollouts=True)``, the rollout's tanh layers by torch (SB3's
+  numbers bit for bit) instead of numpy (``--exact``);
 * ``fast-K``: ``FastPPO`` with K torch threads (``--threads K``);
 * ``fast-numpy``: ``FastPPO`` with every optional numba kernel off (``--numpy``:
   ``FORMATION_ENVS_BACKEND=numpy`` for the env, the baseline and the normaliser), i.e. the
@@ -18,7 +20,7 @@ medians over the rounds are compared. The update's arithmetic is the same for ``
 Printed: per variant the median seconds of a rollout's collection and of its update, in
 microseconds per vec-step (B · N agent-steps) too, and their ratio to ``sb3``.
 
-Run:  python scripts/collection_benchmark.py [--rollouts 8] [--threads 2] [--numpy]
+Run:  python scripts/collection_benchmark.py [--rollouts 8] [--threads 2] [--numpy] [--exact]
 """
 
 from __future__ import annotations
@@ -31,8 +33,9 @@ import time
 from typing import Any
 
 
-def build(learner: str) -> Any:
-    """A model of ``learner`` ("sb3" or "fast") at train.py's defaults, ready to collect."""
+def build(learner: str, **extra: Any) -> Any:
+    """A model of ``learner`` ("sb3" or "fast") at train.py's defaults, ready to collect
+    (``extra``: keyword arguments of the model's class)."""
     import stable_baselines3
     from stable_baselines3.common.vec_env import VecNormalize
 
@@ -45,7 +48,7 @@ def build(learner: str) -> Any:
         venv, cls = trainer.make_train_env(cfg), FastPPO
     else:  # SB3's own PPO and VecNormalize
         venv, cls = trainer.make_train_env(cfg, VecNormalize), stable_baselines3.PPO
-    model = trainer.make_model(cfg, venv, cls=cls)
+    model = trainer.make_model(cfg, venv, cls=cls, **extra)
     model._setup_learn(cfg.timesteps, None)  # resets the env (and the staggered warm-up)
     return model
 
@@ -67,11 +70,15 @@ def numpy_only(on: bool):
             os.environ[BACKEND_ENV] = saved
 
 
-def measure(rollouts: int, threads: int | None, numpy: bool = False) -> dict[str, dict[str, float]]:
+def measure(
+    rollouts: int, threads: int | None, numpy: bool = False, exact: bool = False
+) -> dict[str, dict[str, float]]:
     """Median collection and update seconds per variant over ``rollouts`` interleaved rounds."""
     import torch
 
     variants = {"sb3": (build("sb3"), 1, False), "fast": (build("fast"), 1, False)}
+    if exact:
+        variants["fast-exact"] = (build("fast", exact_rollouts=True), 1, False)
     if threads is not None:
         variants[f"fast-{threads}"] = (build("fast"), threads, False)
     if numpy:
@@ -125,10 +132,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     p.add_argument("--rollouts", type=int, default=8, help="interleaved rounds (default 8)")
     p.add_argument("--threads", type=int, default=None, help="also FastPPO with this many")
     p.add_argument("--numpy", action="store_true", help="also FastPPO with the numba kernels off")
+    p.add_argument("--exact", action="store_true", help="also FastPPO(exact_rollouts=True)")
     args = p.parse_args(argv)
     if args.rollouts < 1 or (args.threads is not None and args.threads < 1):
         p.error("--rollouts and --threads must be positive integers")
-    res = measure(args.rollouts, args.threads, args.numpy)
+    res = measure(args.rollouts, args.threads, args.numpy, args.exact)
     print(report(res, args.rollouts))
     return res
 

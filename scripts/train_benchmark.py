@@ -173,7 +173,9 @@ def residual_run(
     """One instrumented :func:`formation_rl.trainer.run` at the defaults but ``config``
     (:class:`~formation_rl.config.TrainConfig` fields); ``sb3_ppo``: trained by
     ``stable_baselines3.PPO`` and ``VecNormalize`` themselves instead of the registry's
-    ``FastPPO`` and train.py's ``FastVecNormalize`` (the same numbers, SB3's own loops);
+    ``FastPPO`` and train.py's ``FastVecNormalize`` (SB3's own loops: the same numbers but for
+    the rollout's tanh, torch's there and numpy's in ``FastPPO``, so the results differ in
+    the last bits);
     ``torch_threads``: as ``train.py --torch-threads``."""
     import dataclasses
     import functools

@@ -14,13 +14,14 @@ torch = pytest.importorskip("torch")
 def test_every_variant_is_timed(capsys, monkeypatch):
     monkeypatch.delenv("FORMATION_ENVS_BACKEND", raising=False)
     bench = load_script("collection_benchmark")
-    res = bench.main(["--rollouts", "1", "--threads", "2", "--numpy"])
+    res = bench.main(["--rollouts", "1", "--threads", "2", "--numpy", "--exact"])
     assert torch.get_num_threads() == 1  # restored for whatever runs next
     assert "FORMATION_ENVS_BACKEND" not in os.environ  # the numpy variant's switch, undone
-    for name in ("sb3", "fast", "fast-2", "fast-numpy"):
+    for name in ("sb3", "fast", "fast-2", "fast-numpy", "fast-exact"):
         assert res[name]["collect"] > 0 and res[name]["update"] > 0, name
     out = capsys.readouterr().out
     assert "| fast-2 |" in out and "| fast-numpy |" in out and "collection / sb3" in out
+    assert "| fast-exact |" in out
 
 
 @pytest.mark.parametrize("argv", [["--rollouts", "0"], ["--threads", "0"]])

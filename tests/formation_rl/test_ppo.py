@@ -1,4 +1,5 @@
-"""formation_rl.ppo: FastPPO's rollout collection gives SB3's numbers bit for bit."""
+"""formation_rl.ppo: FastPPO's rollout collection gives SB3's numbers bit for bit (with
+``exact_rollouts``; by default SB3's with numpy's tanh in the rollout)."""
 
 from __future__ import annotations
 
@@ -14,7 +15,16 @@ from stable_baselines3.common.buffers import RolloutBuffer  # noqa: E402
 from formation_envs.config import DEFAULT_COLLISION_RADIUS  # noqa: E402
 from formation_rl import trainer  # noqa: E402
 from formation_rl.config import TrainConfig  # noqa: E402
-from formation_rl.ppo import FastPPO, act, covers, fits, make_plan, store, value  # noqa: E402
+from formation_rl.ppo import (  # noqa: E402
+    FastPPO,
+    act,
+    covers,
+    fits,
+    host_tanh,
+    make_plan,
+    store,
+    value,
+)
 
 torch.set_num_threads(1)
 
@@ -74,7 +84,7 @@ def _assert_same(fast, ref) -> None:
 )
 def test_fast_collection_is_sb3s_bit_for_bit(kw):
     cfg = _config(**kw)
-    fast, ref = _learned(FastPPO, cfg), _learned(sb3.PPO, cfg)
+    fast, ref = _learned(FastPPO, cfg, exact_rollouts=True), _learned(sb3.PPO, cfg)
     assert fast.num_timesteps == ref.num_timesteps == cfg.timesteps
     _assert_same(fast, ref)
 
@@ -88,7 +98,7 @@ def test_collisions_end_episodes_the_same_way():
         hparams={"n_steps": 16, "batch_size": 48, "log_std_init": 1.0},
         env_kwargs={"max_steps": 12, "initial_positions": start},
     )
-    fast, ref = _learned(FastPPO, cfg), _learned(sb3.PPO, cfg)
+    fast, ref = _learned(FastPPO, cfg, exact_rollouts=True), _learned(sb3.PPO, cfg)
     _assert_same(fast, ref)
     lengths = [e["l"] for e in fast.ep_info_buffer]
     assert min(lengths) < 12 and max(lengths) == 12  # both ends occurred
@@ -96,7 +106,7 @@ def test_collisions_end_episodes_the_same_way():
 
 def test_uncovered_policies_fall_back_to_sb3s_loop():
     cfg = _config()
-    fast = _model(FastPPO, cfg, use_sde=True)
+    fast = _model(FastPPO, cfg, use_sde=True, exact_rollouts=True)
     assert not covers(fast.policy)
     fast.learn(cfg.timesteps)
     ref = _learned(sb3.PPO, cfg, use_sde=True)
@@ -189,7 +199,7 @@ def test_act_runs_each_layer_as_its_module_does(monkeypatch, fn, functional):
 def test_a_relu_policy_collects_sb3s_rollouts(monkeypatch):
     _with_activation(monkeypatch, torch.nn.ReLU)
     cfg = _config()
-    _assert_same(_learned(FastPPO, cfg), _learned(sb3.PPO, cfg))
+    _assert_same(_learned(FastPPO, cfg, exact_rollouts=True), _learned(sb3.PPO, cfg))
 
 
 def test_act_rebuilds_a_plan_of_another_batch_size():
@@ -247,6 +257,69 @@ def test_buffers_other_than_sb3s_own_get_their_add(monkeypatch):
     monkeypatch.setattr(RolloutBuffer, "add", lambda buf, *a: calls.append(1) or add(buf, *a))
     _learned(FastPPO, cfg)
     assert not calls  # SB3's own buffer: written by store
-    fast = _learned(FastPPO, cfg, rollout_buffer_class=_Buffer)
+    fast = _learned(FastPPO, cfg, rollout_buffer_class=_Buffer, exact_rollouts=True)
     assert not fits(fast.rollout_buffer) and calls
     _assert_same(fast, _learned(sb3.PPO, cfg, rollout_buffer_class=_Buffer))
+
+
+# ------------------------------------------------------------------ the default: numpy's tanh
+def test_host_tanh_is_faithful_in_place():
+    x = torch.cat([torch.randn(5000) * 4, torch.tensor([0.0, -0.0, 1e-30, 20.0, -20.0])])
+    x = torch.cat([x, torch.tensor([float("inf"), -float("inf"), float("nan")])])
+    ref = np.tanh(x.numpy().astype(np.float64))
+    y = host_tanh(x)
+    assert y is x
+    got = y.numpy()
+    assert np.isnan(got[-1]) and got[-3:-1].tolist() == [1.0, -1.0]
+    ulps = np.abs(
+        got[:-3].view(np.int32).astype(np.int64)
+        - ref[:-3].astype(np.float32).view(np.int32).astype(np.int64)
+    )
+    assert ulps.max() <= 1  # within one unit in the last place of the exact value
+    assert np.signbit(got[5001])  # tanh(−0) = −0
+
+
+def _collect_with_host_tanh(monkeypatch) -> None:
+    """SB3's own collect_rollouts with every nn.Tanh computed by host_tanh (not the update)."""
+    original = sb3.PPO.collect_rollouts
+
+    def collect(self, *args, **kwargs):
+        with monkeypatch.context() as m:
+            m.setattr(torch.nn.Tanh, "forward", lambda self, x: host_tanh(x.clone()))
+            return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(sb3.PPO, "collect_rollouts", collect)
+
+
+@pytest.mark.parametrize("kw", [{}, {"mode": "passive", "stagger": False}])
+def test_default_rollouts_are_sb3s_with_numpys_tanh(monkeypatch, kw):
+    """The default (exact_rollouts=False) rollout is SB3's, bit for bit, once SB3's policy
+    evaluates its tanh layers by numpy during collection; the update is SB3's own."""
+    cfg = _config(**kw)
+    fast = _learned(FastPPO, cfg)
+    assert not fast.exact_rollouts
+    _collect_with_host_tanh(monkeypatch)
+    _assert_same(fast, _learned(sb3.PPO, cfg))
+
+
+def test_default_act_is_close_to_the_policys_forward():
+    model = _model(FastPPO, _config())
+    policy = model.policy
+    plan = make_plan(policy, 37, exact=False)
+    assert plan.pi[1] is host_tanh
+    obs = torch.randn(37, model.observation_space.shape[0]) * 3
+    with torch.inference_mode():
+        torch.manual_seed(5)
+        mine = act(policy, obs, plan)
+        torch.manual_seed(5)
+        theirs = policy(obs)
+    for a, b in zip(mine, theirs, strict=True):
+        torch.testing.assert_close(a.reshape(b.shape), b, rtol=1e-5, atol=1e-6)
+    assert not torch.equal(mine[1], theirs[1].reshape(mine[1].shape))  # it is another tanh
+
+
+def test_exact_rollouts_is_saved_with_the_model(tmp_path):
+    model = _model(FastPPO, _config(), exact_rollouts=True)
+    model.save(tmp_path / "model.zip")
+    assert FastPPO.load(tmp_path / "model.zip", device="cpu").exact_rollouts
+    assert not FastPPO("MlpPolicy", model.get_env(), device="cpu").exact_rollouts
