@@ -18,7 +18,13 @@ medians over the rounds are compared. The update's arithmetic is the same for ``
   path of an install without the ``fast`` extra; the same numbers.
 
 Printed: per variant the median seconds of a rollout's collection and of its update, in
-microseconds per vec-step (B · N agent-steps) too, and their ratio to ``sb3``.
+microseconds per vec-step (B · N agent-steps) too, and their ratio to ``sb3``; then what one
+tanh layer costs by torch and by numpy (``formation_rl.ppo.host_tanh``) at a rollout's batch
+(B · N × 64) and at a minibatch's (1280 × 64), the share of an update that torch's tanh layers
+take at that cost (four per minibatch forward, as the two 64 × 64 networks have them), and how
+the two round: over 10⁶ entries x ~ N(0, 3²), how often each equals the correctly rounded
+tanh (float64's, rounded to float32), how often they differ, and their largest distance in
+units in the last place.
 
 Run:  python scripts/collection_benchmark.py [--rollouts 8] [--threads 2] [--numpy] [--exact]
 """
@@ -100,9 +106,74 @@ def measure(
             times[name]["update"].append(time.perf_counter() - t1)
     torch.set_num_threads(1)
     model = variants["fast"][0]
-    steps = {"vec_steps": model.n_steps, "sub_envs": model.env.num_envs}
+    steps = {
+        "vec_steps": model.n_steps,
+        "sub_envs": model.env.num_envs,
+        "batch_size": model.batch_size,
+        "n_epochs": model.n_epochs,
+    }
     out = {k: {p: statistics.median(v) for p, v in t.items()} for k, t in times.items()}
     return {"steps": steps, **out}
+
+
+def tanh_costs(rows: int, minibatch: int, repeats: int = 2000) -> dict[str, float]:
+    """Median µs of one tanh layer (rows × 64 and minibatch × 64, float32) by torch and by
+    :func:`~formation_rl.ppo.host_tanh`, and how the two round (module docstring)."""
+    import numpy as np
+    import torch
+
+    from formation_rl.ppo import host_tanh
+
+    def per_call(fn, x) -> float:
+        times = []
+        for _ in range(repeats if x.shape[0] <= 256 else repeats // 10):
+            t0 = time.perf_counter()
+            fn(x)
+            times.append(time.perf_counter() - t0)
+        return statistics.median(times) * 1e6
+
+    out: dict[str, float] = {}
+    gen = torch.Generator().manual_seed(0)
+    with torch.inference_mode():
+        for name, n in (("rollout", rows), ("minibatch", minibatch)):
+            x = torch.randn(n, 64, generator=gen) * 3
+            out[f"torch_{name}"] = per_call(torch.tanh, x)
+            out[f"numpy_{name}"] = per_call(lambda t: host_tanh(t.clone()), x)
+            out[f"clone_{name}"] = per_call(torch.clone, x)  # host_tanh's input copy here
+        x = torch.randn(10**6, generator=gen) * 3
+        exact = np.tanh(x.numpy().astype(np.float64)).astype(np.float32)
+        t, h = torch.tanh(x).numpy(), host_tanh(x.clone()).numpy()
+
+    def bits(a: np.ndarray) -> np.ndarray:
+        return a.view(np.int32).astype(np.int64)
+
+    out["torch_exact"] = float(np.mean(t == exact))
+    out["numpy_exact"] = float(np.mean(h == exact))
+    out["differ"] = float(np.mean(t != h))
+    out["max_ulp"] = float(np.abs(bits(t) - bits(h)).max())
+    return out
+
+
+def tanh_report(tanh: dict[str, float], res: dict[str, dict[str, float]]) -> str:
+    """The tanh figures, with torch's tanh layers' share of the ``fast`` variant's update."""
+    steps = res["steps"]
+    rollout = steps["vec_steps"] * steps["sub_envs"]
+    minibatches = -(-rollout // steps["batch_size"]) * steps["n_epochs"]
+    share = 4 * minibatches * tanh["torch_minibatch"] * 1e-6 / res["fast"]["update"]
+    numpy = {k: tanh[f"numpy_{k}"] - tanh[f"clone_{k}"] for k in ("rollout", "minibatch")}
+    return "\n".join(
+        [
+            f"- one tanh layer, {steps['sub_envs']} × 64 (a rollout step's): torch "
+            f"{tanh['torch_rollout']:.1f} µs, numpy {numpy['rollout']:.1f} µs; "
+            f"{steps['batch_size']} × 64 (a minibatch's): torch {tanh['torch_minibatch']:.0f} "
+            f"µs, numpy {numpy['minibatch']:.0f} µs",
+            f"- torch's tanh layers in `fast`'s update: 4 × {minibatches} minibatches × "
+            f"{tanh['torch_minibatch']:.0f} µs = {share:.0%} of its median update",
+            f"- rounding over 10⁶ entries x ~ N(0, 3²): torch correctly rounded on "
+            f"{tanh['torch_exact']:.2%}, numpy on {tanh['numpy_exact']:.2%}; the two differ on "
+            f"{tanh['differ']:.1%}, by at most {tanh['max_ulp']:.0f} unit in the last place",
+        ]
+    )
 
 
 def report(res: dict[str, dict[str, float]], rollouts: int) -> str:
@@ -137,8 +208,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if args.rollouts < 1 or (args.threads is not None and args.threads < 1):
         p.error("--rollouts and --threads must be positive integers")
     res = measure(args.rollouts, args.threads, args.numpy, args.exact)
+    steps = res["steps"]
+    tanh = tanh_costs(steps["sub_envs"], steps["batch_size"])
     print(report(res, args.rollouts))
-    return res
+    print()
+    print(tanh_report(tanh, res))
+    return {**res, "tanh": tanh}
 
 
 if __name__ == "__main__":

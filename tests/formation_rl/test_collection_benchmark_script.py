@@ -22,6 +22,11 @@ def test_every_variant_is_timed(capsys, monkeypatch):
     out = capsys.readouterr().out
     assert "| fast-2 |" in out and "| fast-numpy |" in out and "collection / sb3" in out
     assert "| fast-exact |" in out
+    tanh = res["tanh"]
+    assert tanh["torch_rollout"] > 0 and tanh["numpy_minibatch"] > 0
+    assert tanh["max_ulp"] <= 1  # both faithful: never more than one unit in the last place apart
+    assert 0 < tanh["differ"] < 1 and tanh["torch_exact"] > 0.99
+    assert "torch's tanh layers in `fast`'s update" in out and "rounding over 10⁶ entries" in out
 
 
 @pytest.mark.parametrize("argv", [["--rollouts", "0"], ["--threads", "0"]])
