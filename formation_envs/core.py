@@ -24,11 +24,10 @@ the numpy code here stays the reference, and the kernel gives the same numbers b
 
 from __future__ import annotations
 
-import functools
 import importlib.util
 import os
 from concurrent.futures import ThreadPoolExecutor
-from functools import partial
+from functools import cache, partial
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -105,7 +104,7 @@ def default_threads() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-@functools.cache
+@cache
 def numba_available() -> bool:
     """Whether numba is installed (without importing it)."""
     return importlib.util.find_spec("numba") is not None
@@ -686,10 +685,7 @@ class FormationSim:
         fused pass, run without observations if it has not run for this state)."""
         m = self._m
         if m.info_values is None:
-            if self._kernel is not None:
-                self._measure_numba(m, None)
-            else:
-                self.measure(None)
+            self.measure(None)
         return dict(m.info_values)
 
     def hamiltonian(self) -> Array:

@@ -19,9 +19,10 @@ Gaussian); at each step it
   and the elementwise tail (a = μ + σ ⊙ ε, log π) is numpy's float32 arithmetic on the tensors'
   own memory, the same operations in torch's order;
 * computes tanh with numpy (:func:`host_tanh`, on the CPU): torch's float32 tanh takes about
-  3 ns per entry on one core, a tenth of a rollout step's time at 128 × 64 entries per layer,
-  numpy's about a tenth of that; both are faithful (within one unit in the last place), and
-  they round the last bit differently for about a third of the entries.
+  ten times as long, about a seventh of a rollout step's collection at train.py's defaults
+  (``scripts/collection_benchmark.py --exact`` prints both); both are faithful (within one unit
+  in the last place), and they round the last bit differently for about a third of the
+  entries.
   ``FastPPO(exact_rollouts=True)`` keeps torch's tanh;
 * runs it under ``torch.inference_mode()``: its outputs only become numpy arrays (a callback
   reading ``values`` or ``obs_tensor`` from the loop's locals gets inference tensors, which
@@ -205,7 +206,7 @@ def act(
     values = _run(plan.vf, features)
     mean = _run(plan.pi, features)
     noise = th.empty(mean.shape, dtype=mean.dtype, device=mean.device).normal_()
-    if plan.host is not None and mean.device.type == "cpu":
+    if plan.host is not None:  # the policy is on the CPU
         # the elementwise tail in numpy on the tensors' own memory: the same IEEE operations
         # in the same order and dtype as the torch lines below, with less dispatch per call
         sigma, neg_two_var, log_sigma = plan.host

@@ -26,7 +26,6 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
-from formation_envs.core import numba_chosen
 from formation_rl.action_maps import (
     BASELINE_MODES,
     action_bound,
@@ -275,17 +274,9 @@ class ResidualVecEnv(_VecEnvWrapper):  # type: ignore[misc, valid-type]
     def step_async(self, actions: Array) -> None:
         if self._obs is None:
             raise RuntimeError("step_async() before reset()")
+        a = self._copies(np.asarray(actions, dtype=float))
         amap = self.action_map
         base = self.controller.batch(self._obs) if amap.mode in BASELINE_MODES else None
-        if amap.mode == "residual" and numba_chosen():
-            from formation_rl import action_maps_numba as kernel
-
-            if kernel.applies(base, actions) and actions.shape == (self.num_envs, self.dim):
-                force = kernel.residual_force(base, actions, amap.scale, amap.bound)
-                if force is not None:  # else compose_force names the invalid entry
-                    self.venv.step_async(force)
-                    return
-        a = self._copies(np.asarray(actions, dtype=float))
         xi = self._obs[..., self.controller.layout.velocity_error]
         force = compose_force(amap, base, a, self.tanks, xi).reshape(self.num_envs, self.dim)
         self.venv.step_async(force.astype(np.float32))
