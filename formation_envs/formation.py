@@ -386,15 +386,18 @@ class Formation:
 
     def _unmet(self, pos: Array) -> list[tuple[Constraint, float]]:
         """Constraints not met at ``pos`` (|e| in the units of :attr:`_unit` above
-        :data:`REALISATION_TOL`), worst first, with their |e|."""
+        :data:`REALISATION_TOL`), worst first, with their |e|. Errors equal to the 3 significant
+        digits an error message prints keep the constraints' own order, so the message does not
+        depend on the least-squares solver's round-off."""
         errs = self.constraint_errors(pos)[0]
         scaled = errs * self._constraint_weights
         bad = [
-            (c, float(r))
-            for c, r, w in zip(self.constraints, errs, scaled, strict=True)
+            (k, c, float(r))
+            for k, (c, r, w) in enumerate(zip(self.constraints, errs, scaled, strict=True))
             if not w <= REALISATION_TOL
         ]
-        return sorted(bad, key=lambda cr: -cr[1])
+        bad.sort(key=lambda kcr: (-float(f"{kcr[2]:.3g}"), kcr[0]))
+        return [(c, r) for _, c, r in bad]
 
     def _coincident(self, pos: Array) -> tuple[float, int, int] | None:
         """The closest pair of agents (distance, i, j) if they coincide: closer than 1e-6 × the
