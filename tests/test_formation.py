@@ -400,7 +400,10 @@ def test_printed_distance_targets_still_name_the_unmet_constraints():
 def test_unmet_constraints_tied_to_the_printed_digits_keep_their_own_order(monkeypatch):
     """The message must not depend on the solver's round-off: errors equal to the 3 printed
     digits are listed in the constraints' order, a clearly larger one first."""
-    f = Formation.from_shape(np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]), [Distance(0, 1), Distance(1, 2), Distance(0, 2)])
+    f = Formation.from_shape(
+        np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]),
+        [Distance(0, 1), Distance(1, 2), Distance(0, 2)],
+    )
     noise = np.array([0.4 - 1e-12, 0.4 + 1e-12, 0.9])  # ties up to round-off, then the worst
     monkeypatch.setattr(f, "constraint_errors", lambda pos: noise[None])
     order = [f.constraints.index(c) for c, _ in f._unmet(f.reference_positions)]
