@@ -10,6 +10,7 @@ can be evaluated.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -57,15 +58,45 @@ def compare(
     cfg: TrainConfig,
     episodes: int,
     policies: dict[str, str] | None = None,
-) -> tuple[list[dict], list[dict]]:
+    on_policy: Callable[[str], None] | None = None,
+) -> tuple[list[dict], list[dict], dict[str, list]]:
     """Metrics of the baseline and the saved run on the same seeded episodes (EVAL_SEED + j),
-    via ``baselines.evaluate``: (Markdown cells rows, CSV summary rows)."""
+    via ``baselines.evaluate``: (Markdown cells rows, CSV summary rows, each policy's
+    per-episode metrics by label). ``on_policy(label)`` is called before each evaluation."""
     from baselines.metrics import summarise, summary_cells
 
     policies = policies or {"baseline": "baseline", f"{cfg.algo} {cfg.mode}": str(run_dir)}
-    rows, csv_rows = [], []
+    rows, csv_rows, per_episode = [], [], {}
     for label, spec in policies.items():
-        s = summarise(evaluate_on(spec, cfg, episodes))
+        if on_policy is not None:
+            on_policy(label)
+        metrics = evaluate_on(spec, cfg, episodes)
+        s = summarise(metrics)
         rows.append({"policy": label, **summary_cells(s)})
         csv_rows.append({"policy": label, **s})
-    return rows, csv_rows
+        per_episode[label] = metrics
+    return rows, csv_rows, per_episode
+
+
+def verdict(label: str, metrics: list, reference_label: str, reference: list) -> str:
+    """One line: ``label``'s mean episode cost against ``reference_label``'s on the same
+    episodes, the relative change Σc/Σb − 1 with its paired bootstrap interval (episodes
+    redrawn, ``baselines.statistics.relative_change``) and both termination counts."""
+    from baselines.statistics import relative_change
+
+    cost = np.array([m.cost for m in metrics], dtype=float)
+    ref = np.array([m.cost for m in reference], dtype=float)
+    if cost.shape != ref.shape:
+        raise ValueError(
+            f"{label} and {reference_label} must be evaluated on the same episodes: "
+            f"{cost.size} vs {ref.size}"
+        )
+    change = relative_change(cost[None], ref[None], reps=2000).interval
+    word = "cheaper" if change.point < 0 else "dearer"
+    ends = sum(m.terminated for m in metrics), sum(m.terminated for m in reference)
+    return (
+        f"{label}: episode cost {cost.mean():.4g} against the {reference_label}'s "
+        f"{ref.mean():.4g}, {abs(change.point):.1%} {word} "
+        f"(95% interval {change.low:+.1%} to {change.high:+.1%}) on the same {cost.size} "
+        f"episodes; {ends[0]} vs {ends[1]} terminated early"
+    )

@@ -43,7 +43,7 @@ from formation_rl.config import (
     TrainConfig,
     check_torch_threads,
 )
-from formation_rl.evaluation import compare, env_fingerprint, episode_costs
+from formation_rl.evaluation import compare, env_fingerprint, episode_costs, verdict
 from formation_rl.policy import live_policy
 from formation_rl.tank import make_tanks
 
@@ -198,7 +198,11 @@ class RunCallback(BaseCallback):
 
     def _on_rollout_start(self) -> None:  # a rollout boundary: parameters are current
         if self.num_timesteps - self.tr.last_checkpoint >= self.tr.checkpoint_every:
+            if self.bar is not None:
+                self.bar.set_postfix_str("checkpoint and learning-curve point")
             self.tr.checkpoint(self.model)
+            if self.bar is not None:
+                self.bar.set_postfix_str("")
 
     def _on_step(self) -> bool:
         infos, dones = self.locals["infos"], self.locals["dones"]
@@ -207,8 +211,8 @@ class RunCallback(BaseCallback):
             ep = infos[k].get("episode")
             if ep is not None and k % stride == 0:  # one row per copy, not per agent
                 self.tr.episodes.append((self.num_timesteps, -float(ep["r"]), int(ep["l"])))
-        if self.bar is not None:
-            self.bar.update(self.num_timesteps - self.last)
+        if self.bar is not None:  # SB3 ends on a whole rollout: never count past the target
+            self.bar.update(max(0, min(self.num_timesteps, self.bar.total) - self.bar.n))
         self.last = self.num_timesteps
         stop = self.tr.stop_after
         return stop is None or self.num_timesteps < stop
@@ -230,8 +234,10 @@ class Trainer:
         progress: bool = True,
         stop_after: int | None = None,
         on_curve_point: CurveHook | None = None,
+        finish_phases: int = 2,
     ) -> None:
         self.cfg, self.out = cfg, Path(out)
+        self.finish_phases = finish_phases  # the phases after training (see :meth:`phase`)
         self.progress, self.stop_after = progress, stop_after
         self.on_curve_point = on_curve_point
         self.target = cfg.timesteps
@@ -243,6 +249,30 @@ class Trainer:
         self.baseline_curve: tuple[float, ...] | None = None  # env_fingerprint
         self._t0 = 0.0
         self.venv = self.model = None
+        self._phases: Any = None
+
+    def phase(self, name: str | None, total: int = 0) -> None:
+        """Show the work after training (saves, plots, evaluations) as numbered phases on
+        stderr: ``total`` (first call) phases in all; ``None`` closes the display."""
+        if name is None:
+            if self._phases is not None:
+                self._phases.update(self._phases.total - self._phases.n)
+                self._phases.close()
+                self._phases = None
+            return
+        if self._phases is None:
+            from tqdm import tqdm
+
+            self._phases = tqdm(
+                total=max(total, 1),
+                desc=f"after training: {name}",
+                disable=not self.progress,
+                file=sys.stderr,
+                bar_format="{desc} [{n_fmt}/{total_fmt} done, {elapsed}]",
+            )
+        elif self._phases.n < self._phases.total:
+            self._phases.update(1)
+        self._phases.set_description_str(f"after training: {name}")
 
     @property
     def stride(self) -> int:
@@ -393,6 +423,7 @@ class Trainer:
             self.train_seconds += self._elapsed()
         if self.stop_after is not None and model.num_timesteps < self.target:
             return False
+        self.phase("the final policy's learning-curve point and save", self.finish_phases)
         if self.cfg.curve_episodes and model.num_timesteps > self.last_checkpoint:
             t = time.perf_counter()
             self.curve_point(model, int(model.num_timesteps))  # the final policy's point
@@ -446,7 +477,14 @@ def run(
     threads = check_torch_threads(torch_threads)
     validate_run(cfg, out, resume=resume, overwrite=overwrite)
     torch.set_num_threads(threads)
-    tr = Trainer(cfg, out, progress=progress, stop_after=stop_after, on_curve_point=on_curve_point)
+    tr = Trainer(
+        cfg,
+        out,
+        progress=progress,
+        stop_after=stop_after,
+        on_curve_point=on_curve_point,
+        finish_phases=4 if evaluate else 2,  # save, plot (+ the baseline's and the policy's)
+    )
     if resume:
         tr.resume()
     else:
@@ -460,19 +498,29 @@ def run(
             file=sys.stderr,
         )
         return info
+    tr.phase("learning-curve plot")
     curves.plot_curves(out)
     if evaluate:
         from baselines.metrics import markdown_table, write_csv
 
-        rows, csv_rows = compare(out, cfg, cfg.eval_episodes)
-        table = markdown_table(rows)
+        rows, csv_rows, per_episode = compare(
+            out,
+            cfg,
+            cfg.eval_episodes,
+            on_policy=lambda label: tr.phase(f"evaluating {label} on {cfg.eval_episodes} episodes"),
+        )
+        tr.phase(None)
+        (label, metrics), (ref_label, ref) = reversed(per_episode.items())
+        line = verdict(label, metrics, ref_label, ref)
         head = (
             f"{cfg.name}: {info['num_timesteps']} agent-steps in "
             f"{info['train_seconds']:.0f} s ({info['steps_per_second']:.0f} steps/s); "
-            f"{cfg.eval_episodes} episodes, seeds {EVAL_SEED}…\n\n"
+            f"{cfg.eval_episodes} episodes, seeds {EVAL_SEED}…\n\n{line}\n\n"
         )
-        print(head + table, end="")
-        (out / runs.EVALUATION_MD).write_text(head + table)
+        (out / runs.EVALUATION_MD).write_text(head + markdown_table(rows))
         write_csv(out / runs.EVALUATION_CSV, csv_rows)
+        print(f"verdict: {line}")
+        print(f"run directory: {out} (evaluation.md: every metric of both policies)")
         info["comparison"] = csv_rows
+    tr.phase(None)
     return info

@@ -144,7 +144,7 @@ def run_search(args: argparse.Namespace) -> dict[str, Any]:
     best_cfg = trial_config(base, best["config"])
     from formation_rl.evaluation import compare
 
-    rows, _ = compare(out / "runs" / best["trial"], best_cfg, best_cfg.eval_episodes)
+    rows, _, _ = compare(out / "runs" / best["trial"], best_cfg, best_cfg.eval_episodes)
     result = {
         "command": args.command,
         "wall_seconds": wall,

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
+
 import pytest
 from rl_helpers import train_args
 
@@ -20,8 +23,23 @@ def tiny_train():
 
 
 @pytest.fixture(scope="session")
-def ppo_run(tmp_path_factory, tiny_train):
-    """A finished, evaluated tiny PPO run with a checkpoint at 512 steps: (dir, info)."""
+def _ppo_run_printing(tmp_path_factory, tiny_train):
     out = tmp_path_factory.mktemp("runs") / "ppo"
-    info = tiny_train(out, "--checkpoint-every", "512", evaluate=True)
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        info = tiny_train(out, "--checkpoint-every", "512", evaluate=True)
+    return out, info, printed.getvalue()
+
+
+@pytest.fixture(scope="session")
+def ppo_run(_ppo_run_printing):
+    """A finished, evaluated tiny PPO run with a checkpoint at 512 steps: (dir, info)."""
+    out, info, _ = _ppo_run_printing
     return out, info
+
+
+@pytest.fixture(scope="session")
+def ppo_run_output(_ppo_run_printing):
+    """What that run printed on stdout: (dir, text)."""
+    out, _, printed = _ppo_run_printing
+    return out, printed
