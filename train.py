@@ -13,10 +13,12 @@ Usage::
 "hard" benchmark condition, ``MAIN_TIMESTEPS`` agent-steps with each agent rewarded by its
 own share of the cost (``LOCAL_REWARD``; about 3 minutes on an idle 2-core reference machine,
 measured single-threaded, docs/training_speed.md), then the saved policy and the baseline are
-evaluated on the same ``EVAL_EPISODES`` seeded episodes; the comparison table is printed
-and written, with learning curves, into ``--out`` (default
-``runs/<task>-<conditions>-<algo>-<mode>-seed<k>``). A fresh run refuses an ``--out`` that
-already holds a run unless ``--overwrite`` is given.
+evaluated on the same ``EVAL_EPISODES`` seeded episodes. It prints a verdict line and the run
+directory; the full comparison table, learning curves and the model are in ``--out`` (default
+``runs/<task>-<conditions>-<algo>-<mode>-seed<k>``). Without ``--out``, a finished run of the
+same configuration there is reported instead of trained again, and another run there sends
+this one to ``…-2``, ``…-3``; an explicit ``--out`` that already holds a run is refused unless
+``--overwrite`` is given.
 
 This script is a thin command line over the installed :mod:`formation_rl` package:
 

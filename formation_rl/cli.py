@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
@@ -32,7 +33,7 @@ from formation_rl.config import (
     TrainConfig,
     check_torch_threads,
 )
-from formation_rl.runs import default_run_dir, read_run
+from formation_rl.runs import EVALUATION_MD, default_run_dir, is_run_dir, read_run
 
 #: Flags that define a run: (flag, TrainConfig field, default). ``None`` in the parsed
 #: arguments means "not given", so ``--resume`` can tell a conflicting value from a default.
@@ -284,6 +285,44 @@ def resume_config(args: argparse.Namespace) -> TrainConfig:
     return cfg
 
 
+def finished_run(out: Path, cfg: TrainConfig) -> dict[str, Any] | None:
+    """The ``run.json`` of ``out`` if it holds a finished run of exactly ``cfg``, else None."""
+    if not is_run_dir(out):
+        return None
+    try:
+        run = read_run(out)
+        same = TrainConfig.from_dict(run["config"]) == cfg
+    except (ValueError, TypeError, KeyError):
+        return None
+    return run if same and run.get("status") == "done" else None
+
+
+def free_run_dir(name: str) -> Path:
+    """``runs/<name>``, or ``runs/<name>-2``, ``-3``, … : the first that holds no run yet."""
+    out, k = default_run_dir(name), 1
+    while out.exists():
+        k += 1
+        out = default_run_dir(f"{name}-{k}")
+    if k > 1:
+        print(f"{default_run_dir(name)} holds another run; training into {out}", file=sys.stderr)
+    return out
+
+
+def report_finished(out: Path, run: dict[str, Any]) -> dict[str, Any]:
+    """Say what the finished run in ``out`` found (its evaluation's verdict), without training."""
+    print(f"{out} already holds this run, finished at {run.get('num_timesteps')} agent-steps")
+    evaluation = out / EVALUATION_MD
+    lines = evaluation.read_text().splitlines() if evaluation.is_file() else []
+    found = [line for line in lines[1:4] if line.strip() and not line.startswith("|")]
+    if found:
+        print(f"verdict: {found[0]}")
+    print(
+        f"run directory: {out} (train it again with --overwrite, or another one with --seed "
+        f"{run['config'].get('seed', 0) + 1})"
+    )
+    return run
+
+
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     """CLI entry point; returns the run's ``run.json`` (plus the comparison when evaluated)."""
     from formation_rl.trainer import run, validate_run
@@ -299,7 +338,12 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
             cfg, out = resume_config(args), args.resume
         else:
             cfg = config_from_args(args)
-            out = args.out or default_run_dir(cfg.name)
+            out = args.out
+            if out is None:  # the default directory: report an earlier run, or take a fresh one
+                earlier = finished_run(default_run_dir(cfg.name), cfg)
+                if earlier is not None and not args.overwrite:
+                    return report_finished(default_run_dir(cfg.name), earlier)
+                out = default_run_dir(cfg.name) if args.overwrite else free_run_dir(cfg.name)
         validate_run(cfg, out, resume=resume, overwrite=args.overwrite)
     except ValueError as exc:
         parser.error(str(exc))

@@ -191,3 +191,31 @@ def test_corrupt_run_json_is_a_clear_error(ppo_run, tmp_path, capsys):
     out, _ = _copy(ppo_run[0], tmp_path)
     (out / "run.json").write_text("[")
     _refused(["--resume", str(out), "--no-progress"], capsys, "run.json")
+
+
+def _default_out_args(seed: int = 0) -> list[str]:
+    """A tiny evaluated run without --out (so into runs/<name> of the working directory)."""
+    args = train_args("unused", timesteps=512, evaluate=True)
+    k = args.index("--out")
+    return args[:k] + args[k + 2 :] + ["--seed", str(seed)]
+
+
+def test_rerunning_the_same_command_reports_the_finished_run(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    first = main(_default_out_args())
+    verdict = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("verdict: ")]
+    assert len(verdict) == 1
+    again = main(_default_out_args())  # the README's command pasted twice: no error, no training
+    second = capsys.readouterr().out
+    assert "already holds this run" in second and verdict[0] in second
+    assert again["num_timesteps"] == first["num_timesteps"]
+    assert len(list((tmp_path / "runs").iterdir())) == 1
+
+
+def test_a_different_run_in_the_default_directory_gets_a_fresh_one(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    main(_default_out_args())
+    changed = _default_out_args() + ["--hp", "n_epochs=1"]  # same name, another configuration
+    main(changed)
+    names = sorted(p.name for p in (tmp_path / "runs").iterdir())
+    assert len(names) == 2 and names[1] == names[0] + "-2"
