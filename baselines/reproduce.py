@@ -5,7 +5,7 @@ Usage::
     python -m baselines.reproduce --out results/paper            # runs, figures, tables
     python -m baselines.reproduce --out results/paper --docs     # + checks + docs page
     python -m baselines.reproduce --rigidity                     # rigidity evidence only
-    python -m baselines.reproduce --out /tmp/r --dt 0.05 --horizon-scale 0.1   # reduced run
+    python -m baselines.reproduce --out results/reduced --dt 0.05 --horizon-scale 0.1  # reduced
 
 Writes into ``--out``: ``fig4_displacement.png``, ``fig6_distance.png``, ``fig8_bearing.png``,
 ``fig10_angle.png``, ``fig11_heterogeneous.png`` (formation and velocity-tracking errors, as the

@@ -15,8 +15,8 @@ from formation_envs.cost_shares import check_local_weight
 from formation_rl.action_maps import MODES, make_action_map
 from formation_rl.algorithms import ALGOS, check_hparams, resolve_hparams
 
-#: Default budget of the main job (agent-steps): ≈ 3 min single-threaded on the idle 2-core
-#: machine (measured end to end: docs/training_speed.md, "The main job's budget").
+#: Default budget of the main job (agent-steps); its wall time is measured in
+#: docs/training_speed.md.
 MAIN_TIMESTEPS = 3_000_000
 MAIN_TASK = "distance"
 MAIN_CONDITIONS = "hard"
@@ -28,15 +28,15 @@ EVAL_SEED = 1_000_000
 #: Formation copies stepped together (--n-envs) with parameter sharing, their episode phases
 #: spread (--stagger, formation_rl.stagger) so that a rollout of ROLLOUT_COPIES episodes' worth
 #: of steps (n_steps = ROLLOUT_COPIES · T / N_ENVS per copy) still shows every phase: as many
-#: samples and PPO iterations as ROLLOUT_COPIES copies with whole-episode rollouts, at about
-#: 1.5× the rate (docs/training_speed.md, "The defaults since this round").
+#: samples and PPO iterations as ROLLOUT_COPIES copies with whole-episode rollouts, at a
+#: higher rate (docs/training_speed.md).
 N_ENVS = 32
 ROLLOUT_COPIES = 8
 #: Copies of the centralised route (whole-episode rollouts; its envs cannot be staggered).
 N_ENVS_CENTRALISED = ROLLOUT_COPIES
-#: torch threads of training unless ``train.py --torch-threads N`` (set deliberately: on the busy
-#: shared 2-core machine two threads made one PPO update 6–8× slower than one, on the idle one
-#: about 1.3–1.5× faster; docs/training_speed.md, "Threads").
+#: torch threads of training unless ``train.py --torch-threads N``: one, because a second thread
+#: helps PPO's update only on an idle machine and slows it several-fold on a busy one
+#: (docs/training_speed.md).
 TORCH_THREADS = 1
 
 
@@ -56,9 +56,9 @@ ENV_SEED_STRIDE = 1000
 #: (scripts/termination_scale.py, docs/rl_benchmark.md); --reward-clip changes it.
 REWARD_CLIP = 10.0
 #: Weight β of each agent's own share of the cost in its training reward (parameter sharing;
-#: formation_envs.cost_shares, docs/theory.md §10). 0.5 learns faster than the shared reward on
-#: distance and about as well on bearing (docs/training_speed.md, "The defaults since this
-#: round"); runs saved before it existed used the shared reward, β = 0 (TrainConfig.from_dict).
+#: formation_envs.cost_shares, docs/theory.md §10), chosen by the learning checks of
+#: docs/training_speed.md; runs saved before the option existed used the shared reward, β = 0
+#: (TrainConfig.from_dict).
 LOCAL_REWARD = 0.5
 
 
