@@ -54,6 +54,9 @@ class Gains:
         D_b: bearing damping D^b_j = D_b · I_d of eq. (dcb)/(clb) (paper: diag(1, 1)).
         d_a: angle damping d^a_l of eq. (dca)/(cla) (paper: 3).
         D_s: signed-area damping D^s (docs/theory.md §6; not in the paper).
+        k_f: formation stiffness k_f multiplying the formation term −Jᵀe (1: the paper's law;
+            any k_f ≥ 0 keeps the loop passive with the energy ½ξᵀMξ + k_f·V, docs/theory.md
+            §3). Tuned values: :meth:`tuned`.
     """
 
     D_t: float = 1.0
@@ -62,6 +65,7 @@ class Gains:
     D_b: float = 1.0
     d_a: float = 3.0
     D_s: float = 1.0
+    k_f: float = 1.0
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -78,6 +82,13 @@ class Gains:
         if kind not in DAMPING_GAIN:
             raise ValueError(f"unknown constraint type {kind!r}; expected one of {KINDS}")
         return getattr(self, DAMPING_GAIN[kind])
+
+    @classmethod
+    def tuned(cls, task: str, conditions: str) -> Gains:
+        """The gains tuned for ``task`` under benchmark ``conditions`` (:mod:`baselines.tuned`)."""
+        from baselines.tuned import tuned_gains
+
+        return tuned_gains(task, conditions)
 
 
 #: The :class:`Gains` field holding each constraint type's formation damping D.
@@ -180,6 +191,11 @@ def formation_force(layout: ObservationLayout, obs: Array, gains: Gains) -> Arra
     if missing:
         raise ValueError(f"no passivity law for constraint types {missing} (FORCE_TERMS)")
     obs = np.asarray(obs)
+    if gains.k_f != 1.0:  # k_f·e in every slot: the terms are linear in e, so k_f·(−Jᵀe)
+        obs = obs.copy()
+        slots = obs[..., layout.slots].reshape(*obs.shape[:-1], layout.max_degree, -1)
+        slots[..., layout.slot_offsets["error"]] *= gains.k_f
+        obs[..., layout.slots] = slots.reshape(*obs.shape[:-1], -1)
     tables = _kernel_tables(layout, gains) if obs.dtype == np.float64 else None
     if tables is not None and obs.ndim >= 2 and obs.size:
         from baselines import passivity_numba
@@ -385,7 +401,7 @@ class PassivityController:
             raise ValueError(
                 f"observations must be shaped (..., {n}, {self.layout.size}), got {obs.shape}"
             )
-        if friction is None and obs.size and _kernel_applies(self.layout):
+        if friction is None and obs.size and self.gains.k_f == 1.0 and _kernel_applies(self.layout):
             from baselines import passivity_numba  # the same numbers in one compiled pass
 
             if self._tables is None:  # once per controller: its layout and gains are fixed

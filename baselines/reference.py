@@ -5,7 +5,7 @@ This path never touches observations: the force is assembled from the
 is integrated by scipy's ``solve_ivp`` (DOP853). The environment (zero-order hold of the local
 controller) must agree with it to O(dt).
 
-    u = D^r v* − D^t (q̇ − v*) − Σ_groups Jᵀ (e + D J q̇),     m q̈ = −D^r q̇ + u.
+    u = D^r v* − D^t (q̇ − v*) − Σ_groups Jᵀ (k_f e + D J q̇),     m q̈ = −D^r q̇ + u.
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ def closed_loop_force(
     v = np.asarray(target_velocity, dtype=float)
     u = np.asarray(friction, dtype=float)[..., None] * v - gains.D_t * (qdot - v)
     for kind, group in formation.groups.items():
-        w = group.error(q) + gains.damping(kind) * group.jacobian_velocity(q, qdot)
+        w = gains.k_f * group.error(q) + gains.damping(kind) * group.jacobian_velocity(q, qdot)
         u = u - group.jacobian_transpose(q, w, formation.n_agents)
     return u
 
