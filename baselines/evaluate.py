@@ -41,8 +41,10 @@ from baselines.metrics import (
     summary_cells,
     write_csv,
 )
+from baselines.optimal import ExactLQR, LinearisedLQR
 from baselines.passivity import PassivityController
 from baselines.rollout import rollout
+from baselines.tuned import tuned_controller
 from formation_envs.tasks import TASKS
 
 #: Episodes stepped at once in one batched engine (one policy call per step); more are chunked.
@@ -56,6 +58,11 @@ MAX_FRAMES = 150
 POLICIES: dict[str, Callable[[Any], Any]] = {
     # the paper's controller, clipped to the action space so any condition's bounds hold
     "baseline": lambda env: PassivityController(env, saturate=True),
+    # the same law with the gains tuned for the env's task and benchmark conditions
+    "tuned": tuned_controller,
+    # centralised full-state references (docs/references.md): exact on displacement/nominal
+    "lqr": ExactLQR,
+    "tvlqr": LinearisedLQR,
 }
 
 

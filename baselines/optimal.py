@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from baselines.rollout import config_of
 from formation_envs.dynamics import zoh_coefficients
 
 Array = np.ndarray
@@ -255,7 +256,7 @@ class ExactLQR:
     """
 
     def __init__(self, env) -> None:
-        self.config = getattr(env, "unwrapped", env).config
+        self.config = config_of(env)
         check_exact(self.config)
         self.model = linear_model(self.config)
         self.bound = float(np.float32(self.config.max_force))
@@ -297,37 +298,40 @@ class ExactLQR:
         return np.clip(out, -self.bound, self.bound)
 
 
-def _align(q: Array, ref: Array, rotate: bool, scale: bool) -> tuple[Array, Array, Array]:
-    """The target shape ``ref`` (N, d) moved onto positions ``q`` (B, N, d) by a translation,
-    and a rotation and a scaling where allowed (least squares, Kabsch): (aligned (B, N, d),
-    R (B, d, d), s (B,))."""
+def _align(q: Array, ref: Array, alive: Array, rotate: bool, scale: bool) -> tuple[Array, Array]:
+    """The target shape ``ref`` (N, d) moved onto the live agents of ``q`` (B, N, d) by a
+    translation, and a rotation and a scaling where allowed (least squares over the agents
+    with ``alive`` (B, N), Kabsch): (aligned (B, N, d), R (B, d, d))."""
     b, _, d = q.shape
-    qc = q - q.mean(axis=1, keepdims=True)
-    pc = ref - ref.mean(axis=0)
+    wts = alive / np.maximum(alive.sum(axis=1, keepdims=True), 1)  # (B, N), rows sum to 1
+    q_mean = np.einsum("bn,bnd->bd", wts, q)[:, None]
+    r_mean = np.einsum("bn,nd->bd", wts, ref)[:, None]
+    qc, pc = q - q_mean, ref[None] - r_mean
     R = np.broadcast_to(np.eye(d), (b, d, d)).copy()
     if rotate:
-        u, _, vt = np.linalg.svd(np.einsum("nd,bne->bde", pc, qc))
+        u, _, vt = np.linalg.svd(np.einsum("bn,bnd,bne->bde", wts, pc, qc))
         sign = np.sign(np.linalg.det(np.einsum("bij,bjk->bik", u, vt)))
         u[..., -1] *= sign[:, None]
         R = np.einsum("bij,bjk->bki", u, vt)  # R p ≈ q
-    rp = np.einsum("bij,nj->bni", R, pc)
-    s = np.ones(b)
+    rp = np.einsum("bij,bnj->bni", R, pc)
     if scale:
-        s = np.einsum("bni,bni->b", rp, qc) / np.sum(pc * pc)
-        s = np.maximum(s, 1e-6)
-    return q.mean(axis=1, keepdims=True) + s[:, None, None] * rp, R, s
+        s = np.einsum("bn,bni,bni->b", wts, rp, qc) / np.einsum("bn,bni,bni->b", wts, pc, pc)
+        rp = np.maximum(s, 1e-6)[:, None, None] * rp
+    return q_mean + rp, R
 
 
 class LinearisedLQR:
     """Time-varying LQR on the linearisation at the target shape, re-aligned each step
     (module docstring): u_k = R K_k Rᵀ (q − q_aligned, q̇ − v*), clipped to the action space.
+    A failed agent (``engine.alive``) is left out of the alignment and its state counts as on
+    target.
 
     Gains K_k of the finite-horizon problem over the episode (no box: an approximation, as the
     linearisation is), indexed by the engine's step. Achieved, not a bound.
     """
 
     def __init__(self, env) -> None:
-        self.config = cfg = getattr(env, "unwrapped", env).config
+        self.config = cfg = config_of(env)
         if cfg.normalize_actions:
             raise ValueError(
                 "LinearisedLQR drives forces in newtons: build the env without normalize_actions"
@@ -346,11 +350,12 @@ class LinearisedLQR:
     def __call__(self, obs: Array) -> Array:
         if self.engine is None:
             raise RuntimeError("LinearisedLQR.bind(engine) must be called before the first step")
-        sim = self.engine.sim
+        sim, alive = self.engine.sim, self.engine.alive
         q, qdot = np.asarray(sim.q, dtype=float), np.asarray(sim.qdot, dtype=float)
-        aligned, R, _ = _align(q, self.ref, self.rotate, self.scale)
-        dq = np.einsum("bji,bnj->bni", R, q - aligned)  # Rᵀ(q − q_aligned)
-        xi = np.einsum("bji,bnj->bni", R, qdot - self.v)
+        aligned, R = _align(q, self.ref, alive, self.rotate, self.scale)
+        # Rᵀ(q − q_aligned), Rᵀξ; a failed agent counts as on target (its force is lost)
+        dq = np.einsum("bji,bnj->bni", R, q - aligned) * alive[..., None]
+        xi = np.einsum("bji,bnj->bni", R, qdot - self.v) * alive[..., None]
         x = np.concatenate([dq.reshape(len(q), -1), xi.reshape(len(q), -1)], axis=1)
         k = np.minimum(np.asarray(self.engine.steps), len(self.gains) - 1)
         u = np.einsum("bij,bj->bi", self.gains[k], x).reshape(q.shape)
