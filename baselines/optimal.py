@@ -176,10 +176,11 @@ def riccati_plan(
 
 
 def kkt_residual(model: LinearModel, x0: Array, U: Array, lo: Array, hi: Array) -> float:
-    """Largest violation of the box QP's KKT conditions at ``U``, relative to max |∂J/∂u|:
-    free inputs ∂J/∂u = 0, inputs at hi ∂J/∂u ≤ 0, at lo ≥ 0, all inside the box."""
+    """Largest violation of the box QP's KKT conditions at ``U`` (free inputs ∂J/∂u = 0,
+    inputs at hi ∂J/∂u ≤ 0, at lo ≥ 0), relative to the problem's scale max |∂J/∂u| at U = 0,
+    or of the box itself (absolute)."""
     g = model.gradient(x0, U)
-    scale = max(float(np.max(np.abs(g))), 1e-300)
+    scale = max(float(np.max(np.abs(model.gradient(x0, np.zeros_like(U))))), 1e-300)
     at_hi, at_lo = U >= hi, U <= lo
     free = ~(at_hi | at_lo)
     viol = [
@@ -248,24 +249,56 @@ def check_exact(config) -> None:
         )
 
 
-class ExactLQR:
-    """The exact minimum-cost plan of each episode (module docstring), played back.
-
-    A :class:`~baselines.rollout.BatchPolicy`: at each episode start it solves the box QP from
-    the engine's true state over the episode's remaining steps and returns its inputs in turn.
-    """
+class _FullState:
+    """A centralised policy reading the engine's true state: a
+    :class:`~baselines.rollout.BatchPolicy` (``bind(engine)``, ``obs (B, N, size) → forces``),
+    also callable with a PettingZoo env's observation dict (it then reads that env's engine)."""
 
     def __init__(self, env) -> None:
         self.config = config_of(env)
-        check_exact(self.config)
-        self.model = linear_model(self.config)
-        self.bound = float(np.float32(self.config.max_force))
         self.engine = None
-        self.plans: dict[int, Array] = {}  # copy → its plan
-        self.start: dict[int, int] = {}  # copy → the engine step its plan starts at
+        self._own_engine = getattr(getattr(env, "unwrapped", env), "engine", None)
 
     def bind(self, engine) -> None:
         self.engine = engine
+
+    def forces(self, obs: Array) -> Array:
+        raise NotImplementedError
+
+    def __call__(self, obs):
+        if isinstance(obs, dict):  # a PettingZoo env's step: its own engine, copy 0
+            if self._own_engine is None:
+                raise ValueError(
+                    f"{type(self).__name__} was built from a config: it takes batched "
+                    "observations through baselines.rollout, not an observation dict"
+                )
+            if self.engine is not self._own_engine or int(self._own_engine.steps[0]) == 0:
+                self.bind(self._own_engine)
+                self.reset(np.array([0]))
+            u = self.forces(np.zeros((1, self.config.n_agents, 0)))[0]
+            return {a: u[int(a.rsplit("_", 1)[1])].astype(np.float32) for a in obs}
+        if self.engine is None:
+            raise RuntimeError(f"{type(self).__name__}.bind(engine) must come before a step")
+        return self.forces(obs)
+
+    def reset(self, indices: Array) -> None:
+        """Copies ``indices`` start an episode (nothing to clear by default)."""
+
+
+class ExactLQR(_FullState):
+    """The exact minimum-cost plan of each episode (module docstring), played back.
+
+    At each episode start it solves the box QP from the engine's true state over the episode's
+    remaining steps and returns its inputs in turn.
+    """
+
+    def __init__(self, env) -> None:
+        super().__init__(env)
+        check_exact(self.config)
+        self.model = linear_model(self.config)
+        self.bound = float(np.float32(self.config.max_force))
+        self.plans: dict[int, Array] = {}  # copy → its plan
+        self.start: dict[int, int] = {}  # copy → the engine step its plan starts at
 
     def initial_state(self, q: Array, qdot: Array, t: float) -> Array:
         """x = (q − q_ref − v* t, q̇ − v*), flattened: one copy's ``q``, ``qdot`` (N, d)."""
@@ -288,7 +321,7 @@ class ExactLQR:
             self.plans[c] = self.plan(sim.q[c], sim.qdot[c], int(steps[c]))
             self.start[c] = int(steps[c])
 
-    def __call__(self, obs: Array) -> Array:
+    def forces(self, obs: Array) -> Array:
         steps = self.engine.steps
         out = np.zeros((obs.shape[0], self.config.n_agents, self.config.dim))
         for c, plan in self.plans.items():
@@ -320,7 +353,7 @@ def _align(q: Array, ref: Array, alive: Array, rotate: bool, scale: bool) -> tup
     return q_mean + rp, R
 
 
-class LinearisedLQR:
+class LinearisedLQR(_FullState):
     """Time-varying LQR on the linearisation at the target shape, re-aligned each step
     (module docstring): u_k = R K_k Rᵀ (q − q_aligned, q̇ − v*), clipped to the action space.
     A failed agent (``engine.alive``) is left out of the alignment and its state counts as on
@@ -331,7 +364,8 @@ class LinearisedLQR:
     """
 
     def __init__(self, env) -> None:
-        self.config = cfg = config_of(env)
+        super().__init__(env)
+        cfg = self.config
         if cfg.normalize_actions:
             raise ValueError(
                 "LinearisedLQR drives forces in newtons: build the env without normalize_actions"
@@ -342,14 +376,8 @@ class LinearisedLQR:
         self.ref, self.v = _frame(cfg)
         f = cfg.formation
         self.rotate, self.scale = bool(f.rotation_invariant), bool(f.scaling_invariant)
-        self.engine = None
 
-    def bind(self, engine) -> None:
-        self.engine = engine
-
-    def __call__(self, obs: Array) -> Array:
-        if self.engine is None:
-            raise RuntimeError("LinearisedLQR.bind(engine) must be called before the first step")
+    def forces(self, obs: Array) -> Array:
         sim, alive = self.engine.sim, self.engine.alive
         q, qdot = np.asarray(sim.q, dtype=float), np.asarray(sim.qdot, dtype=float)
         aligned, R = _align(q, self.ref, alive, self.rotate, self.scale)
@@ -360,4 +388,4 @@ class LinearisedLQR:
         k = np.minimum(np.asarray(self.engine.steps), len(self.gains) - 1)
         u = np.einsum("bij,bj->bi", self.gains[k], x).reshape(q.shape)
         u = np.einsum("bij,bnj->bni", R, u)
-        return np.clip(u, -self.bound, self.bound)
+        return np.clip(u, -self.bound, self.bound)[: len(obs)]

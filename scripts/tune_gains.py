@@ -31,8 +31,11 @@ sys.path.insert(0, str(ROOT))
 
 from baselines import tuned  # noqa: E402
 from formation_envs.tasks import TASKS  # noqa: E402
+from formation_rl.config import EVAL_SEED  # noqa: E402
 
 CONDITIONS = ["nominal", "hard"]
+#: The benchmark's evaluation episodes (scripts/rl_benchmark.py's BENCHMARK_EPISODES).
+EPISODES = 32
 REPORT = ROOT / "docs" / "references.md"
 
 
@@ -78,6 +81,210 @@ def search(tasks: list[str], conditions: list[str], path: Path) -> None:
             path.write_text(json.dumps(data, indent=1, sort_keys=True) + "\n")
 
 
+# ==================================================================================== report
+def _evaluate(task: str, cond: str, policy) -> tuple[np.ndarray, int]:
+    """Episode costs on the benchmark's evaluation seeds and the number of terminations."""
+    from baselines.evaluate import make_env
+    from baselines.metrics import episode_metrics
+    from baselines.rollout import rollout
+
+    env = make_env(task, None, cond)
+    traces = rollout(env, policy(env), [EVAL_SEED + j for j in range(EPISODES)])
+    return np.array([episode_metrics(t).cost for t in traces]), sum(t.terminated for t in traces)
+
+
+def exact_check(cond: str = "nominal") -> dict[str, float]:
+    """The exact LQR on displacement: its plans from the evaluation starts, their KKT
+    residuals, how many inputs sit at the bound, and the played-back episode costs against
+    the plans' costs (float32 actions, as the env takes them)."""
+    from baselines.evaluate import make_env
+    from baselines.metrics import episode_metrics
+    from baselines.optimal import ExactLQR, kkt_residual, riccati_plan, solve_box_qp
+    from baselines.rollout import rollout
+    from formation_envs.engine import Engine
+
+    env = make_env("displacement", None, cond)
+    cfg, seeds = env.unwrapped.config, [EVAL_SEED + j for j in range(EPISODES)]
+    played = [episode_metrics(t).cost for t in rollout(env, ExactLQR(env), seeds)]
+    engine = Engine(cfg, len(seeds))
+    for c, s in enumerate(seeds):
+        engine.seed(s, c)
+    engine.reset()
+    lqr, bound, T = ExactLQR(env), float(cfg.max_force), cfg.max_steps
+    out = {"kkt": 0.0, "rel_diff_played": 0.0, "rel_diff_optimum": 0.0, "iterations": 0}
+    at_bound, leaves = [], 0
+    for c, cost in enumerate(played):
+        x0 = lqr.initial_state(engine.sim.q[c], engine.sim.qdot[c], 0.0)
+        U, it = solve_box_qp(lqr.model, x0, T, -bound, bound)
+        leaves += bool(np.max(np.abs(riccati_plan(lqr.model, x0, T))) > bound)
+        at_bound.append(int(np.sum(np.abs(U) >= bound)))
+        plan32 = lqr.model.cost(x0, U.astype(np.float32).astype(float))
+        out["kkt"] = max(out["kkt"], kkt_residual(lqr.model, x0, U, -bound, bound))
+        out["rel_diff_played"] = max(out["rel_diff_played"], abs(cost - plan32) / cost)
+        out["rel_diff_optimum"] = max(
+            out["rel_diff_optimum"], abs(cost - lqr.model.cost(x0, U)) / cost
+        )
+        out["iterations"] = max(out["iterations"], it)
+    out |= {"leaves": leaves, "at_bound_max": max(at_bound), "at_bound_total": sum(at_bound)}
+    out["bound"] = bound
+    return out
+
+
+def _cell(costs: np.ndarray, terminated: int) -> str:
+    return f"{costs.mean():.4g} ± {costs.std():.3g} ({terminated})"
+
+
+def report_page(tasks: list[str], conditions: list[str], path: Path) -> str:
+    """docs/references.md: paper vs tuned gains vs the optimal references."""
+    from baselines.optimal import ExactLQR, LinearisedLQR, check_exact
+    from baselines.passivity import Gains, PassivityController
+    from formation_envs.config import make_config
+
+    stored = tuned.stored_results(path)
+    search_info = stored["search"]
+    start = time.process_time()
+    rows, gains_rows = [], []
+    for task in tasks:
+        for cond in conditions:
+            gains = tuned.tuned_gains(task, cond, path)
+            paper = _evaluate(task, cond, lambda env: PassivityController(env, saturate=True))
+            tuned_ = _evaluate(task, cond, lambda env, g=gains: PassivityController(env, g))
+            try:
+                check_exact(make_config(task, conditions=cond))
+                ref, kind = _evaluate(task, cond, ExactLQR), "exact optimum (`lqr`)"
+            except ValueError:
+                ref, kind = _evaluate(task, cond, LinearisedLQR), "achieved, not a bound (`tvlqr`)"
+            gap = paper[0].mean() - ref[0].mean()
+            share = f"{(paper[0].mean() - tuned_[0].mean()) / gap:.0%}" if gap > 0 else "—"
+            rows.append(
+                f"| {task} | {cond} | {_cell(*paper)} | {_cell(*tuned_)} | "
+                f"{tuned_[0].mean() / paper[0].mean() - 1:+.0%} | {_cell(*ref)} | {kind} | "
+                f"{share} |"
+            )
+            res = stored["results"][task][cond]
+            fields = tuned.searched_fields(task)
+            gains_rows.append(
+                f"| {task} | {cond} | "
+                + ", ".join(f"{f} = {getattr(gains, f):.3g}" for f in fields)
+                + f" | {res['paper_train_cost']:.4g} → {res['train_cost']:.4g} | "
+                f"{res['evaluations']} | {res['cpu_seconds']:.0f} |"
+            )
+    check = exact_check() if "displacement" in tasks and "nominal" in conditions else None
+    cpu = time.process_time() - start
+    lo, hi = search_info["seeds"]
+    return _PAGE.format(
+        date=time.strftime("%Y-%m-%d", time.gmtime()),
+        cpu=cpu_name(),
+        seconds=cpu,
+        eval_lo=EVAL_SEED,
+        eval_hi=EVAL_SEED + EPISODES - 1,
+        episodes=EPISODES,
+        tune_lo=lo,
+        tune_hi=hi,
+        tune_episodes=hi - lo + 1,
+        grid=", ".join(
+            f"{k} ∈ {{{', '.join(f'{x:g}' for x in v)}}}" for k, v in tuned.GRID.items()
+        ),
+        low=tuned.LOW,
+        high=tuned.HIGH,
+        optimiser=search_info["optimiser"],
+        search_cpu=search_info["cpu"],
+        search_date=search_info["date"],
+        search_seconds=sum(
+            r["cpu_seconds"] for t in stored["results"].values() for r in t.values()
+        ),
+        paper_gains=", ".join(f"{k} = {v:g}" for k, v in vars(Gains()).items()),
+        rows="\n".join(rows),
+        gains_rows="\n".join(gains_rows),
+        check=_check_text(check),
+    )
+
+
+def _check_text(check: dict | None) -> str:
+    if check is None:
+        return "(displacement/nominal not in this report)"
+    return (
+        f"On the {EPISODES} evaluation starts the unconstrained optimum (the Riccati plan) "
+        f"leaves the action box ±{check['bound']:g} N in {check['leaves']} episodes, so the box "
+        f"is active: the constrained optimum holds {check['at_bound_total']} force components "
+        f"at the bound in all (at most {check['at_bound_max']} in one episode, all in the first "
+        f"steps), found in at most {check['iterations']} active-set iterations, with a KKT "
+        f"residual of at most {check['kkt']:.1e} (relative to the cost's gradient at zero "
+        f"force). Played back "
+        f"in the env (actions rounded to float32, the env's action dtype), each episode's cost "
+        f"equals the plan's cost to {check['rel_diff_played']:.1e} (relative; the same float32 "
+        f"actions) and the float64 optimum's cost to {check['rel_diff_optimum']:.1e}."
+    )
+
+
+_PAGE = """# Tuned and optimal references
+
+Generated by `python scripts/tune_gains.py --report` on {date} ({cpu}; {seconds:.0f} s of CPU).
+Every number below comes from that command; the tuned gains it evaluates are those stored in
+`baselines/data/tuned_gains.json` by `python scripts/tune_gains.py` (the search, run on
+{search_date}, {search_cpu}, {search_seconds:.0f} s of CPU in all).
+
+How far is the paper's controller from the best achievable cost on the benchmark, and how much
+of that distance does tuning two or three of its gains close?
+
+## The rows
+
+* **paper**: `PassivityController` with the paper's gains ({paper_gains}), clipped to the
+  action space (`python -m baselines.evaluate --policy baseline`).
+* **tuned**: the same law with the gains tuned for the task and condition
+  (`Gains.tuned(task, conditions)`, `--policy tuned`), including the formation stiffness k_f of
+  docs/theory.md §3 (k_f = 1 is the paper's law; any k_f ≥ 0 keeps it passive). Still
+  distributed: each agent's force uses only its own observation.
+* **reference**: centralised, full-state controllers that read the true state (positions and
+  velocities of every agent, undelayed and noise-free) and know the nominal plant
+  (`baselines/optimal.py`):
+  * on **displacement / nominal**, the **exact optimum** (`--policy lqr`): the plant is linear and
+    the cost quadratic, so the minimum of the env's episode cost over all force sequences in the
+    action box is a convex QP (finite-horizon LQR with the env's exact zero-order hold and the
+    stage cost c_k = H^cl(x_{{k+1}}) + w·|u_k|² exactly as `formation_envs.engine` charges it, the
+    box ±max_force handled exactly by an active-set method). No controller can do better on
+    these starts.
+  * elsewhere, **achieved, not a bound** (`--policy tvlqr`): time-varying LQR gains of the
+    linearisation at the target shape, applied to the state relative to the target shape
+    re-aligned to the formation at every step (translation, and rotation and scale where the
+    constraints allow them; a failed agent is left out), clipped to the action space. A better
+    controller may exist; under "hard" it ignores the force limit, the unknown masses and the
+    wind in its design.
+
+## Episode costs
+
+The benchmark's {episodes} evaluation episodes, seeds {eval_lo}…{eval_hi} (random starts,
+`reset(seed=…)`), costed as `baselines.evaluate` costs them (−Σ_t r_t, a terminated episode
+charged the rest of its horizon, docs/theory.md §9): mean ± std over the episodes, and in
+parentheses the number of terminated episodes. "tuned vs paper" is the change of the mean cost;
+"gap closed" is (paper − tuned) / (paper − reference), the share of the distance from the paper's
+controller to the reference that the tuned gains cover (— where the reference is not cheaper
+than the paper's controller).
+
+| task | conditions | paper | tuned | tuned vs paper | reference | reference kind | gap closed |
+|---|---|---|---|---|---|---|---|
+{rows}
+
+## The exact optimum, checked
+
+{check}
+
+## The search
+
+Per task × condition, `baselines.tuned.tune` minimises the mean episode cost on {tune_episodes}
+training episodes, seeds {tune_lo}…{tune_hi} (disjoint from the evaluation seeds above and from
+every training run's seeds), over the logarithms of the velocity damping D_t, the formation
+damping of each constraint type of the task and the stiffness k_f, each in [{low:g}, {high:g}]:
+first a grid ({grid}; every formation damping takes the one grid value), then {optimiser},
+started from the grid's best point (or the paper's gains, if better). The stored gains are the
+best point evaluated. Training cost: paper gains → tuned gains on the training episodes.
+
+| task | conditions | tuned gains | training cost | evaluations | CPU s |
+|---|---|---|---|---|---|
+{gains_rows}
+"""
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python scripts/tune_gains.py", description=__doc__)
     p.add_argument("--tasks", nargs="+", default=list(TASKS), help="tasks (default: all)")
@@ -93,8 +300,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     if unknown:
         p.error(f"unknown task or conditions {unknown}")
     if args.report:
-        from baselines.optimal import report_page  # noqa: PLC0415
-
         args.out.write_text(report_page(args.tasks, args.conditions, args.gains_file))
         print(f"wrote {args.out}")
     else:

@@ -193,3 +193,17 @@ def test_linearised_lqr_is_no_worse_than_the_paper_baseline(task):
     if task == "displacement":  # and on a quadratic task, no better than the exact optimum
         exact = [episode_metrics(t).cost for t in rollout(env, ExactLQR(env), seeds)]
         assert np.all(np.array(exact) <= np.array(ref) + 1e-12)
+
+
+@pytest.mark.parametrize(("name", "task"), [("lqr", "displacement"), ("tvlqr", "angle")])
+def test_references_drive_a_pettingzoo_env_as_in_the_batched_rollout(name, task):
+    env = make_env(task, None, "nominal", max_steps=40)
+    policy = load_policy(name, env)
+    obs, _ = env.reset(seed=5)
+    cost = 0.0
+    while env.agents:
+        obs, rewards, *_ = env.step(policy(obs))
+        cost -= rewards["agent_0"]
+    batched = make_env(task, None, "nominal", max_steps=40)
+    trace = rollout(batched, load_policy(name, batched), [5])[0]
+    assert cost == pytest.approx(episode_metrics(trace).cost, rel=1e-12)
