@@ -138,9 +138,11 @@ def tune(
     *,
     seeds: list[int] | None = None,
     max_evaluations: int = MAX_EVALUATIONS,
+    grid: dict[str, tuple[float, ...]] | None = None,
 ) -> dict[str, Any]:
     """Search the gains of ``task`` under ``conditions`` (module docstring); returns the best
-    gains found (``"gains"``), their and the paper gains' mean training cost, and the counts."""
+    gains found (``"gains"``), their and the paper gains' mean training cost, and the counts.
+    ``grid``: the coarse grid's values per :data:`GRID` key (default :data:`GRID`)."""
     from scipy.optimize import minimize
 
     seeds = list(range(TUNE_SEED, TUNE_SEED + TUNE_EPISODES)) if seeds is None else list(seeds)
@@ -157,12 +159,13 @@ def tune(
         return seen[key]
 
     start = time.process_time()
-    grid = [
+    values = GRID if grid is None else grid
+    points = [
         np.log([dt, *[dmp] * len(dampings), kf])
-        for dt, dmp, kf in itertools.product(GRID["D_t"], GRID["damping"], GRID["k_f"])
+        for dt, dmp, kf in itertools.product(values["D_t"], values["damping"], values["k_f"])
     ]
     paper = np.log([getattr(Gains(), f) for f in fields])
-    best = min([paper, *grid], key=cost)
+    best = min([paper, *points], key=cost)
     grid_evaluations = len(seen)
     # the first simplex: the best grid point and a step of STEP in each log-gain
     simplex = np.vstack([best, best + STEP * np.eye(len(fields))])

@@ -22,7 +22,7 @@ from baselines.optimal import (
     solve_box_qp,
 )
 from baselines.rollout import rollout
-from baselines.tuned import TUNE_SEED, TUNED_GAINS_FILE, episode_costs, tuned_gains
+from baselines.tuned import TUNE_SEED, TUNED_GAINS_FILE, episode_costs, tune, tuned_gains
 from formation_envs.config import make_config
 from formation_envs.dynamics import zoh_step
 from formation_envs.engine import Engine
@@ -107,6 +107,17 @@ def test_evaluate_runs_the_tuned_gains_by_name(capsys):
         main(["--task", "distance", "--policy", "tuned", "--episodes", "1", "--no-progress",
               "--conditions", "windy"])  # fmt: skip
     assert exc.value.code == 2
+
+
+def test_the_search_improves_on_the_paper_gains_on_its_training_seeds():
+    seeds, grid = [TUNE_SEED, TUNE_SEED + 1], {"D_t": (3.0,), "damping": (1.0,), "k_f": (3.0,)}
+    res = tune("displacement", "nominal", seeds=seeds, max_evaluations=6, grid=grid)
+    assert set(res["gains"]) == {"D_t", "D_f", "k_f"}  # the task's damping only
+    assert res["train_cost"] < res["paper_train_cost"]
+    got = episode_costs(
+        "displacement", "nominal", Gains(**res["gains"]), [TUNE_SEED, TUNE_SEED + 1]
+    )
+    assert got.mean() == pytest.approx(res["train_cost"], rel=1e-12)
 
 
 def test_tuned_gains_beat_the_paper_gains_on_held_out_seeds():
