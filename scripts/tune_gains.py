@@ -155,7 +155,9 @@ def report_page(tasks: list[str], conditions: list[str], path: Path) -> str:
             except ValueError:
                 ref, kind = _evaluate(task, cond, LinearisedLQR), "achieved, not a bound (`tvlqr`)"
             gap = paper[0].mean() - ref[0].mean()
-            share = f"{(paper[0].mean() - tuned_[0].mean()) / gap:.0%}" if gap > 0 else "—"
+            share = f"{(paper[0].mean() - tuned_[0].mean()) / gap:.0%}"
+            if ref[0].mean() >= tuned_[0].mean():  # the reference locates no optimum here
+                share = "— (reference dearer than tuned)"
             rows.append(
                 f"| {task} | {cond} | {_cell(*paper)} | {_cell(*tuned_)} | "
                 f"{tuned_[0].mean() / paper[0].mean() - 1:+.0%} | {_cell(*ref)} | {kind} | "
@@ -258,8 +260,10 @@ The benchmark's {episodes} evaluation episodes, seeds {eval_lo}…{eval_hi} (ran
 charged the rest of its horizon, docs/theory.md §9): mean ± std over the episodes, and in
 parentheses the number of terminated episodes. "tuned vs paper" is the change of the mean cost;
 "gap closed" is (paper − tuned) / (paper − reference), the share of the distance from the paper's
-controller to the reference that the tuned gains cover (— where the reference is not cheaper
-than the paper's controller).
+controller to the reference that the tuned gains cover. Where the reference costs more than the
+tuned gains, it says nothing about the optimum (which is below both) and the share is not
+given: there the linearised design (no force limit, nominal masses, no collision avoidance)
+is not a good approximation, and "hard" combines all of them.
 
 | task | conditions | paper | tuned | tuned vs paper | reference | reference kind | gap closed |
 |---|---|---|---|---|---|---|---|
