@@ -138,6 +138,7 @@ def report_page(tasks: list[str], conditions: list[str], path: Path) -> str:
     """docs/references.md: paper vs tuned gains vs the optimal references."""
     from baselines.optimal import ExactLQR, LinearisedLQR, check_exact
     from baselines.passivity import Gains, PassivityController
+    from baselines.stability import max_stable_dt
     from formation_envs.config import make_config
 
     stored = tuned.stored_results(path)
@@ -169,6 +170,7 @@ def report_page(tasks: list[str], conditions: list[str], path: Path) -> str:
                 f"| {task} | {cond} | "
                 + ", ".join(f"{f} = {getattr(gains, f):.3g}" for f in fields)
                 + f" | {res['paper_train_cost']:.4g} → {res['train_cost']:.4g} | "
+                f"{max_stable_dt(make_config(task, conditions=cond), gains):.3g} | "
                 f"{res['evaluations']} | {res['cpu_seconds']:.0f} |"
             )
     check = exact_check() if "displacement" in tasks and "nominal" in conditions else None
@@ -199,6 +201,7 @@ def report_page(tasks: list[str], conditions: list[str], path: Path) -> str:
         rows="\n".join(rows),
         gains_rows="\n".join(gains_rows),
         check=_check_text(check),
+        dt=make_config(tasks[0]).dt,
     )
 
 
@@ -281,10 +284,13 @@ every training run's seeds), over the logarithms of the velocity damping D_t, th
 damping of each constraint type of the task and the stiffness k_f, each in [{low:g}, {high:g}]:
 first a grid ({grid}; every formation damping takes the one grid value), then {optimiser},
 started from the grid's best point (or the paper's gains, if better). The stored gains are the
-best point evaluated. Training cost: paper gains → tuned gains on the training episodes.
+best point evaluated. Training cost: paper gains → tuned gains on the training episodes;
+max stable dt: the largest control period at which the tuned law's sampled closed loop is
+stable on the nominal plant (`baselines.stability.max_stable_dt`, docs/theory.md §7; the env's
+is {dt:g} s).
 
-| task | conditions | tuned gains | training cost | evaluations | CPU s |
-|---|---|---|---|---|---|
+| task | conditions | tuned gains | training cost | max stable dt [s] | evaluations | CPU s |
+|---|---|---|---|---|---|---|
 {gains_rows}
 """
 
