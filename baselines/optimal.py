@@ -297,8 +297,10 @@ class ExactLQR(_FullState):
         check_exact(self.config)
         self.model = linear_model(self.config)
         self.bound = float(np.float32(self.config.max_force))
-        self.plans: dict[int, Array] = {}  # copy → its plan
-        self.start: dict[int, int] = {}  # copy → the engine step its plan starts at
+        cfg = self.config
+        #: each copy's plan (B, T, N, d), zero past its end, and the engine step it starts at
+        self.plans = np.zeros((0, cfg.max_steps, cfg.n_agents, cfg.dim))
+        self.start = np.zeros(0, dtype=np.int64)
 
     def initial_state(self, q: Array, qdot: Array, t: float) -> Array:
         """x = (q − q_ref − v* t, q̇ − v*), flattened: one copy's ``q``, ``qdot`` (N, d)."""
@@ -316,19 +318,20 @@ class ExactLQR(_FullState):
     def reset(self, indices: Array) -> None:
         if self.engine is None:
             raise RuntimeError("ExactLQR.bind(engine) must be called before reset")
-        sim, steps = self.engine.sim, self.engine.steps
-        for c in np.asarray(indices).tolist():
-            self.plans[c] = self.plan(sim.q[c], sim.qdot[c], int(steps[c]))
+        sim, steps, b = self.engine.sim, self.engine.steps, self.engine.num_envs
+        if len(self.plans) != b:
+            self.plans = np.zeros((b, *self.plans.shape[1:]))
+            self.start = np.zeros(b, dtype=np.int64)
+        for c in np.asarray(indices).tolist():  # one QP per starting episode
+            plan = self.plan(sim.q[c], sim.qdot[c], int(steps[c]))
+            self.plans[c] = 0.0
+            self.plans[c, : len(plan)] = plan
             self.start[c] = int(steps[c])
 
     def forces(self, obs: Array) -> Array:
-        steps = self.engine.steps
-        out = np.zeros((obs.shape[0], self.config.n_agents, self.config.dim))
-        for c, plan in self.plans.items():
-            k = int(steps[c]) - self.start[c]
-            if k < len(plan):
-                out[c] = plan[k]
-        return np.clip(out, -self.bound, self.bound)
+        k = np.asarray(self.engine.steps) - self.start
+        k = np.clip(k, 0, self.plans.shape[1] - 1)  # a finished copy's force is unused
+        return self.plans[np.arange(len(k)), k][: len(obs)]
 
 
 def _align(q: Array, ref: Array, alive: Array, rotate: bool, scale: bool) -> tuple[Array, Array]:

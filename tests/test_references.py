@@ -109,6 +109,12 @@ def test_evaluate_runs_the_tuned_gains_by_name(capsys):
     assert exc.value.code == 2
 
 
+def test_tuned_gains_exist_for_benchmark_conditions_only():
+    env = make_env("distance", None, {"obs_noise_std": 0.01})
+    with pytest.raises(ValueError, match="benchmark conditions"):
+        load_policy("tuned", env)
+
+
 def test_the_search_improves_on_the_paper_gains_on_its_training_seeds():
     seeds, grid = [TUNE_SEED, TUNE_SEED + 1], {"D_t": (3.0,), "damping": (1.0,), "k_f": (3.0,)}
     res = tune("displacement", "nominal", seeds=seeds, max_evaluations=6, grid=grid)
