@@ -230,7 +230,7 @@ Every number below comes from that command; the tuned gains it evaluates are tho
 {search_date}, {search_cpu}, {search_seconds:.0f} s of CPU in all).
 
 How far is the paper's controller from the best achievable cost on the benchmark, and how much
-of that distance does tuning two or three of its gains close?
+of that distance does tuning its gains close?
 
 ## The rows
 
@@ -265,8 +265,9 @@ parentheses the number of terminated episodes. "tuned vs paper" is the change of
 "gap closed" is (paper − tuned) / (paper − reference), the share of the distance from the paper's
 controller to the reference that the tuned gains cover. Where the reference costs more than the
 tuned gains, it says nothing about the optimum (which is below both) and the share is not
-given: there the linearised design (no force limit, nominal masses, no collision avoidance)
-is not a good approximation, and "hard" combines all of them.
+given: there the linearised design is not a good approximation (the constraints are
+nonlinear away from the target shape; under "hard" its design also knows no force limit, no
+mass mismatch and no collisions).
 
 | task | conditions | paper | tuned | tuned vs paper | reference | reference kind | gap closed |
 |---|---|---|---|---|---|---|---|
