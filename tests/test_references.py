@@ -224,3 +224,18 @@ def test_references_drive_a_pettingzoo_env_as_in_the_batched_rollout(name, task)
     batched = make_env(task, None, "nominal", max_steps=40)
     trace = rollout(batched, load_policy(name, batched), [5])[0]
     assert cost == pytest.approx(episode_metrics(trace).cost, rel=1e-12)
+
+
+def test_tune_gains_script_rejects_unknown_names(capsys):
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "tune_gains.py"
+    spec = importlib.util.spec_from_file_location("tune_gains", path)
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    for argv in (["--tasks", "nope"], ["--conditions", "stormy"]):
+        with pytest.raises(SystemExit) as exc:
+            script.main(argv)
+        assert exc.value.code == 2
+        assert "error: unknown task or conditions" in capsys.readouterr().err
