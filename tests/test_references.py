@@ -74,6 +74,13 @@ def test_stiffness_gain_keeps_the_scaled_energy_non_increasing(task):
     assert h[-1] < 0.5 * h[0]  # and it does dissipate
 
 
+def test_a_stiffer_spring_shortens_the_stable_control_period():
+    from baselines.stability import max_stable_dt
+
+    cfg = make_config("displacement", conditions="nominal")
+    assert max_stable_dt(cfg, Gains(k_f=4.0)) < max_stable_dt(cfg, Gains())
+
+
 # ------------------------------------------------------------------------ tuned gains
 def test_tuned_gains_load_from_the_stored_file():
     table = json.loads(TUNED_GAINS_FILE.read_text())["gains"]
