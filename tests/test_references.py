@@ -78,7 +78,7 @@ def test_a_stiffer_spring_shortens_the_stable_control_period():
     from baselines.stability import max_stable_dt
 
     cfg = make_config("displacement", conditions="nominal")
-    assert max_stable_dt(cfg, Gains(k_f=4.0)) < max_stable_dt(cfg, Gains())
+    assert max_stable_dt(cfg, Gains(k_f=20.0)) < 0.5 * max_stable_dt(cfg, Gains())
 
 
 # ------------------------------------------------------------------------ tuned gains
