@@ -139,15 +139,22 @@ def tune(
     seeds: list[int] | None = None,
     max_evaluations: int = MAX_EVALUATIONS,
     grid: dict[str, tuple[float, ...]] | None = None,
+    fields: list[str] | None = None,
 ) -> dict[str, Any]:
     """Search the gains of ``task`` under ``conditions`` (module docstring); returns the best
     gains found (``"gains"``), their and the paper gains' mean training cost, and the counts.
-    ``grid``: the coarse grid's values per :data:`GRID` key (default :data:`GRID`)."""
+    ``grid``: the coarse grid's values per :data:`GRID` key (default :data:`GRID`);
+    ``fields``: the gains searched (default :func:`searched_fields`; the others keep the
+    paper's values)."""
     from scipy.optimize import minimize
 
     seeds = list(range(TUNE_SEED, TUNE_SEED + TUNE_EPISODES)) if seeds is None else list(seeds)
-    fields = searched_fields(task)
-    dampings = [f for f in fields if f not in ("D_t", "k_f")]
+    fields = searched_fields(task) if fields is None else list(fields)
+    unknown = [f for f in fields if f not in searched_fields(task)]
+    if unknown:
+        raise ValueError(
+            f"cannot search {unknown} for {task!r}: choose from {searched_fields(task)}"
+        )
     lo, hi = np.log(LOW), np.log(HIGH)
     seen: dict[tuple[float, ...], float] = {}
 
@@ -160,10 +167,12 @@ def tune(
 
     start = time.process_time()
     values = GRID if grid is None else grid
+    pick = {"D_t": 0, "k_f": 2}  # a grid point's value of each field (dampings: index 1)
     points = [
-        np.log([dt, *[dmp] * len(dampings), kf])
-        for dt, dmp, kf in itertools.product(values["D_t"], values["damping"], values["k_f"])
+        np.log([p[pick.get(f, 1)] for f in fields])
+        for p in itertools.product(values["D_t"], values["damping"], values["k_f"])
     ]
+    points = list({tuple(p): p for p in points}.values())  # a field not searched: fewer points
     paper = np.log([getattr(Gains(), f) for f in fields])
     best = min([paper, *points], key=cost)
     grid_evaluations = len(seen)

@@ -173,7 +173,9 @@ def report_page(tasks: list[str], conditions: list[str], path: Path) -> str:
                 f"{max_stable_dt(make_config(task, conditions=cond), gains):.3g} | "
                 f"{res['evaluations']} | {res['cpu_seconds']:.0f} |"
             )
-    check = exact_check() if "displacement" in tasks and "nominal" in conditions else None
+    exact = "displacement" in tasks and "nominal" in conditions
+    check = exact_check() if exact else None
+    ablation = without_stiffness(path) if exact else None
     cpu = time.process_time() - start
     lo, hi = search_info["seeds"]
     return _PAGE.format(
@@ -201,7 +203,44 @@ def report_page(tasks: list[str], conditions: list[str], path: Path) -> str:
         rows="\n".join(rows),
         gains_rows="\n".join(gains_rows),
         check=_check_text(check),
+        ablation=_ablation_text(ablation),
         dt=make_config(tasks[0]).dt,
+    )
+
+
+def without_stiffness(path: Path, task: str = "displacement", cond: str = "nominal") -> dict:
+    """The same search with k_f held at 1 (only D_t and the dampings), evaluated as the rows
+    are: what the stiffness gain adds."""
+    from baselines.optimal import ExactLQR
+    from baselines.passivity import Gains, PassivityController
+
+    fields = [f for f in tuned.searched_fields(task) if f != "k_f"]
+    res = tuned.tune(task, cond, fields=fields)
+    gains = Gains(**res["gains"])
+    costs = {
+        "paper": _evaluate(task, cond, lambda env: PassivityController(env, saturate=True))[0],
+        "no_kf": _evaluate(task, cond, lambda env: PassivityController(env, gains))[0],
+        "tuned": _evaluate(
+            task, cond, lambda env: PassivityController(env, tuned.tuned_gains(task, cond, path))
+        )[0],
+        "optimum": _evaluate(task, cond, ExactLQR)[0],
+    }
+    return {"gains": res["gains"], "task": task, "cond": cond} | {
+        k: float(v.mean()) for k, v in costs.items()
+    }
+
+
+def _ablation_text(a: dict | None) -> str:
+    if a is None:
+        return "(displacement/nominal not in this report)"
+    gap = a["paper"] - a["optimum"]
+    gains = ", ".join(f"{k} = {v:.3g}" for k, v in a["gains"].items())
+    return (
+        f"The same search on {a['task']}/{a['cond']} with k_f held at 1 (the paper's law, its "
+        f"dampings only) finds {gains}: mean cost {a['no_kf']:.4g} on the evaluation episodes, "
+        f"{(a['paper'] - a['no_kf']) / gap:.0%} of the gap to the optimum closed, against "
+        f"{a['tuned']:.4g} and {(a['paper'] - a['tuned']) / gap:.0%} with k_f searched too "
+        f"(paper {a['paper']:.4g}, optimum {a['optimum']:.4g})."
     )
 
 
@@ -276,6 +315,10 @@ mass mismatch and no collisions).
 ## The exact optimum, checked
 
 {check}
+
+## What the stiffness gain adds
+
+{ablation}
 
 ## The search
 
