@@ -16,8 +16,11 @@ default) starts from the task's random initial distribution; ``--preset paper`` 
 ``paper_line`` for displacement) is the paper's example. ``--conditions NAME ...`` passes
 ``conditions=NAME`` to the env constructor (the benchmark condition bundles of issue 4).
 Policies are named by :func:`load_policy`. Bad arguments (unknown names, ``--episodes`` < 1,
-an unreadable run directory, ``--out``/``--render`` paths that cannot be written) stop with
-``error: …`` and exit status 2 before any episode runs.
+an unreadable, corrupt or mismatched run directory, ``--out``/``--render`` paths that cannot
+be written) stop with ``error: …`` and exit status 2 before any episode runs.
+
+Loading a run directory executes nothing from it (:mod:`formation_rl.policy`); SB3's pickled
+files of older runs are loaded only with ``--unsafe-pickle`` (a pickle can run any code).
 """
 
 from __future__ import annotations
@@ -59,13 +62,14 @@ POLICIES: dict[str, Callable[[Any], Any]] = {
 }
 
 
-def load_policy(spec: str, env) -> Any:
+def load_policy(spec: str, env, allow_pickle: bool = False) -> Any:
     """The policy named by ``spec`` for ``env`` (the protocol of :mod:`baselines.rollout`).
 
     ``"baseline"``: :class:`~baselines.PassivityController` (paper gains, clipped to the
     action space). A directory written by ``train.py`` (with ``run.json``): the trained policy,
     :func:`formation_rl.policy.load_run_policy` (imported only then: it needs the ``rl``
-    extra, stable-baselines3 and torch). Other kinds are registered in :data:`POLICIES`.
+    extra, stable-baselines3 and torch; ``allow_pickle``: SB3's pickled files of older runs,
+    which can run code). Other kinds are registered in :data:`POLICIES`.
     """
     if spec in POLICIES:
         return POLICIES[spec](env)
@@ -76,7 +80,7 @@ def load_policy(spec: str, env) -> Any:
         from formation_rl.policy import load_run_policy
 
         try:
-            return load_run_policy(spec, env)
+            return load_run_policy(spec, env, allow_pickle=allow_pickle)
         except ModuleNotFoundError as exc:
             raise ValueError(
                 f"--policy {spec} is a training run; loading it needs the 'rl' extra "
@@ -120,12 +124,13 @@ def evaluate(
     conditions: str | None = None,
     env_kwargs: dict[str, Any] | None = None,
     progress: Any = None,
+    allow_pickle: bool = False,
 ) -> list[EpisodeMetrics]:
     """Metrics of ``episodes`` seeded episodes (seeds ``seed`` … ``seed + episodes − 1``),
     stepped :data:`BATCH` at a time in one batched engine (:func:`baselines.rollout.rollout`)."""
     check_episodes(episodes)
     env = make_env(task, preset, conditions, **dict(env_kwargs or {}))
-    pol = load_policy(policy, env)
+    pol = load_policy(policy, env, allow_pickle)
     seeds = range(seed, seed + int(episodes))
     traces = rollout(env, pol, seeds, max_batch=BATCH, progress=progress)
     env.close()
@@ -144,16 +149,13 @@ def check_episodes(episodes: Any) -> int:
 
 
 def check_run_dir(spec: str) -> None:
-    """If ``spec`` names a training run directory, check its files before anything loads.
-
-    ``run.json`` must hold a JSON object and the ``vecnormalize.pkl`` next to the model that
-    will be loaded (the final one, else the newest checkpoint's) must exist and unpickle.
-    ValueError naming the file otherwise; a ``spec`` that is no run directory passes.
-    """
+    """If ``spec`` names a training run directory, check its ``run.json`` before anything
+    loads: a JSON object with a ``config`` entry (ValueError naming the file otherwise; the
+    weights and statistics are checked when :func:`load_policy` loads them). A ``spec`` that
+    is no run directory passes."""
     import json
-    import pickle
 
-    from formation_rl.runs import MODEL_FILE, RUN_JSON, VECNORM_FILE, latest_checkpoint
+    from formation_rl.runs import RUN_JSON
 
     run = Path(spec)
     if spec in POLICIES or not run.is_dir() or not (run / RUN_JSON).exists():
@@ -163,27 +165,16 @@ def check_run_dir(spec: str) -> None:
         data = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ValueError(f"{path} is empty or not valid JSON ({exc}); re-run train.py") from exc
-    if not isinstance(data, dict) or "config" not in data:
+    if not isinstance(data, dict) or not isinstance(data.get("config"), dict):
         raise ValueError(f"{path} is not a train.py run description (no 'config' entry)")
-    ckpt = latest_checkpoint(run)
-    folder = run if (run / MODEL_FILE).is_file() or ckpt is None else ckpt
-    vecnorm = folder / VECNORM_FILE
-    if not vecnorm.is_file():
-        raise ValueError(f"{vecnorm} is missing: the run's normalisation statistics are needed")
-    try:
-        with vecnorm.open("rb") as fh:
-            pickle.load(fh)
-    except Exception as exc:  # unpickling raises many types; all mean the same here
-        raise ValueError(f"{vecnorm} is corrupt and cannot be loaded ({exc})") from exc
 
 
 def check_output_dir(path: Path, arg: str = "--out") -> None:
-    """``path`` (given as ``arg``) must be a directory or creatable as one (no file on its way)."""
-    for p in (path, *path.parents):
-        if p.exists():
-            if not p.is_dir():
-                raise ValueError(f"{arg} {str(path)!r}: {str(p)!r} is a file, not a directory")
-            return
+    """``path`` (given as ``arg``) must be a writable directory or creatable as one (no file
+    on its way, its nearest existing folder writable)."""
+    from formation_rl.runs import check_writable
+
+    check_writable(Path(path), arg)
 
 
 def check_render_path(path: Path) -> None:
@@ -212,6 +203,7 @@ def render_episode(
     policy: str,
     conditions: str | None = None,
     env_kwargs: dict[str, Any] | None = None,
+    allow_pickle: bool = False,
 ) -> int:
     """Write one episode as an animated GIF (or MP4 with imageio-ffmpeg); returns frame count."""
     import imageio.v3 as iio
@@ -219,7 +211,7 @@ def render_episode(
     path = Path(path)
     check_render_path(path)
     env = make_env(task, preset, conditions, render_mode="rgb_array", **dict(env_kwargs or {}))
-    pol = load_policy(policy, env)
+    pol = load_policy(policy, env, allow_pickle)
     stride = max(1, math.ceil(env.unwrapped.config.max_steps / MAX_FRAMES))
     obs, _ = env.reset(seed=seed)
     frames, k = [env.render()], 0
@@ -281,14 +273,18 @@ def _parser() -> argparse.ArgumentParser:
         default=None,
         help="write one episode (first task/condition, seed SEED) as .gif/.mp4",
     )
+    p.add_argument(
+        "--unsafe-pickle",
+        action="store_true",
+        help="load a run directory's SB3-pickled model.zip/vecnormalize.pkl (older runs); a "
+        "pickle can run any code: only for files you trust",
+    )
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """CLI entry point (``formation-evaluate``)."""
-    from tqdm import tqdm
-
     parser = _parser()
     args = parser.parse_args(argv)
     tasks = list(TASKS) if args.task == ["all"] else list(args.task)
@@ -314,12 +310,24 @@ def main(argv: Sequence[str] | None = None) -> int:
         check_run_dir(args.policy)
         steps = []  # progress total: max_steps per episode chunk of each group
         for t, c in groups:
-            cfg = make_env(t, preset, c, **env_kwargs).unwrapped.config
-            steps.append(cfg.max_steps * math.ceil(args.episodes / BATCH))
-        load_policy(args.policy, make_env(tasks[0], preset, conditions[0], **env_kwargs))
+            env = make_env(t, preset, c, **env_kwargs)
+            steps.append(env.unwrapped.config.max_steps * math.ceil(args.episodes / BATCH))
+            load_policy(args.policy, env, args.unsafe_pickle)  # fits every group's env
     except ValueError as exc:
         parser.error(str(exc))
+    try:
+        return _run(args, argv, tasks, preset, conditions, env_kwargs, steps)
+    except OSError as exc:  # e.g. a full disk while writing the results
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return 2
 
+
+def _run(args, argv, tasks, preset, conditions, env_kwargs, steps) -> int:
+    """The checked run of :func:`main`: every group's episodes, the table, the files."""
+    from tqdm import tqdm
+
+    groups = [(t, c) for t in tasks for c in conditions]
     rows, csv_rows, episode_rows = [], [], []
     with tqdm(total=sum(steps), unit="step", file=sys.stderr, disable=args.no_progress) as bar:
         for t, c in groups:
@@ -333,6 +341,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 conditions=c,
                 env_kwargs=env_kwargs,
                 progress=bar,
+                allow_pickle=args.unsafe_pickle,
             )
             ident = {
                 "task": t,
@@ -363,6 +372,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             policy=args.policy,
             conditions=conditions[0],
             env_kwargs=env_kwargs,
+            allow_pickle=args.unsafe_pickle,
         )
         print(f"wrote {args.render} ({n} frames)", file=sys.stderr)
     return 0

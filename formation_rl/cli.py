@@ -13,7 +13,7 @@ import json
 from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 from formation_rl.action_maps import MODES
 from formation_rl.algorithms import ALGOS
@@ -303,13 +303,25 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         validate_run(cfg, out, resume=resume, overwrite=args.overwrite)
     except ValueError as exc:
         parser.error(str(exc))
-    return run(
-        cfg,
-        out,
-        resume=resume,
-        overwrite=args.overwrite,
-        progress=not args.no_progress,
-        evaluate=not args.no_eval,
-        stop_after=args.stop_after,
-        torch_threads=args.torch_threads,
-    )
+    try:
+        return run(
+            cfg,
+            out,
+            resume=resume,
+            overwrite=args.overwrite,
+            progress=not args.no_progress,
+            evaluate=not args.no_eval,
+            stop_after=args.stop_after,
+            torch_threads=args.torch_threads,
+        )
+    except (ValueError, OSError) as exc:  # e.g. another writer, a full disk: no traceback
+        fail(exc)
+
+
+def fail(exc: BaseException) -> NoReturn:
+    """``error: …`` on stderr and exit status 2 (a problem found once work has started)."""
+    import sys
+
+    text = f"{exc.filename}: {exc.strerror}" if isinstance(exc, OSError) and exc.filename else exc
+    print(f"error: {text}", file=sys.stderr)
+    raise SystemExit(2)

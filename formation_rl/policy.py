@@ -9,32 +9,34 @@ PettingZoo-style policy for ``baselines.evaluate``: ``actions = policy(obs_dict)
 an episode (the batched evaluator's reset hook); a batch of another size than the tanks' starts
 fresh tanks at T_0. :func:`live_policy` wraps the model being trained the same way (the
 learning-curve evaluations of :mod:`formation_rl.evaluation`).
+
+**What loading runs.** By default nothing from the directory is executed: ``run.json`` is
+JSON, the weights and statistics are numbers (:mod:`formation_rl.artifacts`), and the model
+and normaliser are rebuilt from the run's validated configuration. SB3's pickled
+``model.zip``/``vecnormalize.pkl`` of older runs are read only with ``allow_pickle=True``
+(which warns: a pickle can run any code).
 """
 
 from __future__ import annotations
 
-import pickle
+import contextlib
+import random
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from formation_rl import artifacts, runs
 from formation_rl.action_maps import BASELINE_MODES, ActionMap, compose_force, learner_obs
 from formation_rl.algorithms import algo_class
 from formation_rl.baseline import baseline_controller
-from formation_rl.runs import model_files, read_run
 from formation_rl.tank import EnergyTanks, make_tanks
 
 Array = np.ndarray
-
-
-def load_vecnormalize(path: str | Path):
-    """The pickled VecNormalize of a run, detached from any env, with ``training=False``."""
-    with open(path, "rb") as fh:
-        vn = pickle.load(fh)
-    vn.training = False
-    return vn
+#: The run.json entries a policy needs besides ``config``.
+RUN_KEYS = ("env_args", "action_map", "n_agents", "obs_size")
 
 
 @dataclass
@@ -116,31 +118,90 @@ class RLPolicy:
         return {a: u[i].astype(np.float32) for i, a in enumerate(names) if a in observations}
 
 
+def run_config(path: Path, run: dict[str, Any]):
+    """The validated :class:`~formation_rl.config.TrainConfig` of ``run`` (its ``run.json``
+    read from ``path``); ValueError naming the file and what is wrong."""
+    from formation_rl.config import TrainConfig
+
+    where = path / runs.RUN_JSON
+    missing = [k for k in RUN_KEYS if k not in run]
+    if missing:
+        raise ValueError(f"{where} is corrupt: missing {missing}")
+    try:
+        cfg = TrainConfig.from_dict(run["config"])
+        ActionMap(**run["action_map"])
+    except (TypeError, ValueError, KeyError) as exc:
+        raise ValueError(f"{where} holds an invalid configuration: {exc}") from None
+    if not isinstance(run["env_args"], dict) or run["env_args"] != cfg.env_args:
+        raise ValueError(f"{where} is corrupt: env_args do not match its config")
+    return cfg
+
+
+@contextlib.contextmanager
+def _kept_rng() -> Iterator[None]:
+    """Leave the global random, numpy and torch generators as they were (building a model
+    seeds them)."""
+    import torch
+
+    state = random.getstate(), np.random.get_state(), torch.get_rng_state()  # noqa: NPY002
+    try:
+        yield
+    finally:
+        random.setstate(state[0])
+        np.random.set_state(state[1])  # noqa: NPY002
+        torch.set_rng_state(state[2])
+
+
+def rebuild(cfg, folder: Path):
+    """(model, VecNormalize) of a run rebuilt from ``cfg`` as training builds them, with the
+    weights and statistics of ``folder``'s ``model.pt``/``vecnormalize.json`` (numbers only;
+    ValueError naming the file that is corrupt or does not fit)."""
+    from formation_rl.trainer import make_model, make_train_env
+
+    model_path, vn_path = folder / runs.MODEL_FILE, folder / runs.VECNORM_FILE
+    state = artifacts.read_model(model_path)
+    stats = artifacts.read_vecnormalize(vn_path)
+    with _kept_rng():
+        venv = make_train_env(cfg)
+        artifacts.apply_vecnormalize(venv, stats, vn_path)
+        model = make_model(cfg, venv)
+    artifacts.apply_model(model, state, cfg.algo, model_path)
+    return model, venv
+
+
 def load_run_policy(
-    path: str | Path, env=None, *, checkpoint: bool = False, deterministic: bool = True
+    path: str | Path,
+    env=None,
+    *,
+    checkpoint: bool = False,
+    deterministic: bool = True,
+    allow_pickle: bool = False,
 ) -> RLPolicy:
     """Load a run directory as an :class:`RLPolicy` for ``env`` (any form of the run's task).
 
     ``env`` is checked against the run (task, agents, observation size, force bound); without
-    it, the run's own task configuration is rebuilt. ``checkpoint=True`` loads the newest
-    checkpoint even if the run finished (the final model otherwise, else the checkpoint).
+    it, the run's own task configuration is rebuilt. The final model is loaded if the run
+    finished, else (or with ``checkpoint=True``) the newest complete checkpoint
+    (:func:`formation_rl.runs.model_dir`). Nothing from the directory is executed (module
+    docstring); ``allow_pickle=True`` instead unpickles SB3's ``model.zip`` and
+    ``vecnormalize.pkl`` (older runs; only for files you trust). ValueError naming the file
+    that is missing, corrupt or does not fit.
     """
     import torch
 
     torch.set_num_threads(1)
     path = Path(path)
-    run = read_run(path)
-    cfg = run["config"]
-    model_path, vn_path = model_files(path, checkpoint)
+    run = runs.read_run(path)
+    cfg = run_config(path, run)
     if env is None:
         from formation_envs.env import FormationParallelEnv
 
-        env = FormationParallelEnv(cfg["task"], **run["env_args"])
+        env = FormationParallelEnv(cfg.task, **run["env_args"])
     base = getattr(env, "unwrapped", env)
     config, layout = base.config, base.layout
     task = getattr(config.task, "name", None)
-    if task is not None and task != cfg["task"]:
-        raise ValueError(f"run {path} was trained on the {cfg['task']} task, not {task}")
+    if task is not None and task != cfg.task:
+        raise ValueError(f"run {path} was trained on the {cfg.task} task, not {task}")
     amap = ActionMap(**run["action_map"])
     if layout.size != run["obs_size"] or config.n_agents != run["n_agents"]:
         raise ValueError(
@@ -152,19 +213,25 @@ def load_run_policy(
             f"run {path} was trained with the force bound ±{amap.bound} N; the env has "
             f"±{config.max_force} N (different conditions?)"
         )
-    model = algo_class(cfg["algo"]).load(str(model_path), device="cpu")
-    tanks = make_tanks(config, amap)
+    if allow_pickle:
+        folder = runs.legacy_dir(path, checkpoint)
+        model, vecnorm = artifacts.load_legacy(
+            algo_class(cfg.algo), *(folder / n for n in runs.LEGACY_FILES[:2])
+        )
+    else:
+        model, vecnorm = rebuild(cfg, runs.model_dir(path, checkpoint))
+    vecnorm.training = False
     return RLPolicy(
         model=model,
-        vecnorm=load_vecnormalize(vn_path),
+        vecnorm=vecnorm,
         action_map=amap,
-        centralised=bool(cfg["centralised"]),
+        centralised=cfg.centralised,
         controller=baseline_controller(config, layout, amap.bound),
         n_agents=config.n_agents,
         dim=config.dim,
         obs_size=layout.size,
         deterministic=deterministic,
-        tanks=tanks,
+        tanks=make_tanks(config, amap),
     )
 
 

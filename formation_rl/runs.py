@@ -4,11 +4,12 @@ A run directory written by ``train.py`` holds (this module is the one source of 
 
     run.json             the training configuration, status, step count, wall-clock, steps/s
                          (+ "ray": the node, when trained by a Ray task: formation_rl.cluster)
-    model.zip            the final SB3 model
-    vecnormalize.pkl     its VecNormalize statistics (observation mean/var, reward scale)
+    model.pt             the final model's weights (:mod:`formation_rl.artifacts`: numbers only)
+    vecnormalize.json    its VecNormalize statistics (observation mean/var, reward scale)
     checkpoints/LATEST   name of the newest complete checkpoint, e.g. ``step_000123456``
-    checkpoints/step_*/  model.zip, vecnormalize.pkl, state.json (+ replay_buffer.pkl when
+    checkpoints/step_*/  model.pt, vecnormalize.json, state.json (+ replay_buffer.npz when
                          off-policy); the newest KEEP_CHECKPOINTS are kept
+    .lock                held (``flock``) by the one process writing the run
     curve.csv            training episodes: timesteps, episode cost, length (per copy)
     eval_curve.csv       deterministic evaluation during training vs the baseline on fixed seeds
     tb/                  TensorBoard logs
@@ -16,11 +17,19 @@ A run directory written by ``train.py`` holds (this module is the one source of 
     learning_curve.png   the curves (:mod:`formation_rl.curves`)
 
 A shipped policy (:func:`export_run`, ``models/<task>-<conditions>-<mode>-seed<k>/``) keeps
-only ``run.json``, ``model.zip`` and ``vecnormalize.pkl``: still a run directory to
-``python -m baselines.evaluate --policy``.
+only ``run.json``, ``model.pt`` and ``vecnormalize.json``: still a run directory to
+``python -m baselines.evaluate --policy``. Runs written before this layout hold SB3's pickled
+``model.zip`` and ``vecnormalize.pkl`` (:data:`LEGACY_FILES`), loaded only on request.
 
-A checkpoint is written into ``checkpoints/.tmp_<step>`` and renamed, then ``LATEST`` is
-replaced atomically, so a kill at any moment leaves the previous checkpoint usable.
+**One writer.** A process that writes a run holds :func:`lock_run` (an ``flock`` on
+``.lock``, released by the OS when the process ends, even on SIGKILL); a second one is refused.
+
+**Crash safety.** A checkpoint is written into ``checkpoints/.tmp_<step>`` and renamed, then
+``LATEST`` is replaced atomically, so a kill at any moment leaves the previous checkpoint
+usable. The final save writes a checkpoint of the final step first, then replaces the final
+files one by one (each atomically), then ``run.json`` with status ``"done"``: until then,
+:func:`model_dir` gives the newest checkpoint, so a kill leaves a loadable run and a
+continued run keeps its earlier model until the new one is complete.
 """
 
 from __future__ import annotations
@@ -29,16 +38,20 @@ import contextlib
 import csv
 import json
 import os
+import re
 import shutil
-import zipfile
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
 RUN_JSON = "run.json"
-MODEL_FILE = "model.zip"
-VECNORM_FILE = "vecnormalize.pkl"
-REPLAY_FILE = "replay_buffer.pkl"
+MODEL_FILE = "model.pt"
+VECNORM_FILE = "vecnormalize.json"
+REPLAY_FILE = "replay_buffer.npz"
+LOCK_FILE = ".lock"
+#: SB3's pickled files of runs written before :mod:`formation_rl.artifacts` (model, statistics,
+#: replay buffer): loading them can run code, so only on request.
+LEGACY_FILES = ("model.zip", "vecnormalize.pkl", "replay_buffer.pkl")
 STATE_FILE = "state.json"
 CHECKPOINTS = "checkpoints"
 LATEST = "LATEST"
@@ -60,6 +73,7 @@ RUN_FILES = (
     EVALUATION_MD,
     EVALUATION_CSV,
     CURVE_PNG,
+    *LEGACY_FILES,
 )
 #: Checkpoints kept on disk (the newest ones).
 KEEP_CHECKPOINTS = 2
@@ -122,20 +136,110 @@ def atomic_write(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
+def atomic_copy(src: Path, dest: Path) -> None:
+    """Copy ``src`` to ``dest`` through a temporary file and a rename."""
+    tmp = dest.with_name(f".{dest.name}.tmp")
+    shutil.copyfile(src, tmp)
+    os.replace(tmp, dest)
+
+
+# ------------------------------------------------------------------ one writer
+class RunLockedError(ValueError):
+    """Another process is writing the run directory."""
+
+
+@contextlib.contextmanager
+def lock_run(out: Path) -> Iterator[None]:
+    """Hold the run directory's writer lock (``flock`` on ``out/.lock``, with this process's
+    pid in it); :class:`RunLockedError` naming the holder's pid if another process has it.
+    The OS releases it when the process ends, however it ends (no stale locks)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    key = str(out.resolve())
+    fd = os.open(out / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        _take(fd, out)
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, str(os.getpid()).encode(), 0)
+        _HELD.add(key)
+        yield
+    finally:
+        _HELD.discard(key)
+        os.close(fd)  # releases the lock
+
+
+#: Run directories whose lock this process holds (flock also excludes a second open here).
+_HELD: set[str] = set()
+
+
+def _take(fd: int, out: Path) -> None:
+    import fcntl
+
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        pid = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+        raise RunLockedError(
+            f"{out} is being written by another process (pid {pid}); wait for it to end "
+            "or choose another --out"
+        ) from None
+
+
+def check_unlocked(out: Path) -> None:
+    """:class:`RunLockedError` if another process holds ``out``'s writer lock (creates
+    nothing)."""
+    if str(Path(out).resolve()) in _HELD:
+        return
+    try:
+        fd = os.open(Path(out) / LOCK_FILE, os.O_RDWR)
+    except OSError:
+        return  # no lock file (or none we can open): nobody has written here with a lock
+    try:
+        _take(fd, Path(out))
+    finally:
+        os.close(fd)
+
+
+def check_writable(path: Path, arg: str) -> None:
+    """ValueError naming ``arg`` unless ``path`` is, or can be created as, a writable directory:
+    no file on its way, and its nearest existing folder accepts a new file (checked by
+    creating and removing one, which also catches read-only file systems)."""
+    import tempfile
+
+    path = Path(path)
+    for p in (path, *path.parents):
+        if p.exists() or p.is_symlink():
+            if not p.is_dir():
+                raise ValueError(f"{arg} {str(path)!r}: {str(p)!r} is a file, not a directory")
+            try:
+                with tempfile.TemporaryFile(dir=p):
+                    pass
+            except OSError as exc:
+                raise ValueError(
+                    f"{arg} {str(path)!r}: {str(p)!r} is not writable ({exc})"
+                ) from None
+            return
+
+
 # ------------------------------------------------------------------ fresh runs
 def check_fresh_out(out: Path, overwrite: bool) -> None:
     """ValueError unless a fresh run may write into ``out``: not a file, and (without
     ``overwrite``) no existing run or other files in it. Touches nothing."""
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} is a file, not a run directory")
-    if out.is_dir() and any(out.iterdir()) and not overwrite:
+    check_writable(out, "--out")
+    if _holds_files(out) and not overwrite:
         what = "a training run" if is_run_dir(out) else "files"
         raise ValueError(
             f"--out {out} already holds {what}; pass --overwrite to replace it, "
             f"--resume {out} to continue it, or choose another --out"
         )
-    if overwrite and out.is_dir() and any(out.iterdir()) and not is_run_dir(out):
+    if overwrite and _holds_files(out) and not is_run_dir(out):
         raise ValueError(f"--overwrite: {out} is not a training run directory; not touching it")
+
+
+def _holds_files(out: Path) -> bool:
+    return out.is_dir() and any(p.name != LOCK_FILE for p in out.iterdir())
 
 
 def clear_run(out: Path) -> None:
@@ -154,7 +258,13 @@ def latest_checkpoint(path: str | Path) -> Path | None:
     marker = Path(path) / CHECKPOINTS / LATEST
     if not marker.is_file():
         return None
-    ckpt = Path(path) / CHECKPOINTS / marker.read_text().strip()
+    try:
+        name = marker.read_text().strip()
+    except (OSError, UnicodeDecodeError):
+        return None
+    if not re.fullmatch(r"step_\d+", name):  # never a path out of checkpoints/
+        return None
+    ckpt = Path(path) / CHECKPOINTS / name
     return ckpt if (ckpt / STATE_FILE).is_file() else None
 
 
@@ -178,33 +288,12 @@ def save_checkpoint(
     return ckpt
 
 
-def _check_zip(path: Path) -> None:
-    if not path.is_file():
-        raise ValueError(f"checkpoint file {path} is missing")
-    try:
-        with zipfile.ZipFile(path) as zf:
-            bad = zf.testzip()
-    except (OSError, zipfile.BadZipFile) as exc:
-        raise ValueError(f"checkpoint file {path} is corrupt: {exc}") from None
-    if bad is not None:
-        raise ValueError(f"checkpoint file {path} is corrupt (member {bad})")
-
-
-def _check_pickle(path: Path) -> None:
-    import pickle
-
-    if not path.is_file():
-        raise ValueError(f"checkpoint file {path} is missing")
-    try:
-        with path.open("rb") as fh:
-            pickle.load(fh)
-    except Exception as exc:  # any unpickling failure means an unusable file
-        raise ValueError(f"checkpoint file {path} is corrupt: {exc}") from None
-
-
 def read_checkpoint(ckpt: Path, off_policy: bool) -> dict[str, Any]:
     """The checked ``state.json`` of a checkpoint; ValueError naming the file if it, the model,
-    the statistics or (``off_policy``) the replay buffer is missing or corrupt."""
+    the statistics or (``off_policy``) the replay buffer is missing or corrupt (read as numbers
+    only: :mod:`formation_rl.artifacts`)."""
+    from formation_rl import artifacts
+
     path = ckpt / STATE_FILE
     try:
         state = json.loads(path.read_text())
@@ -216,52 +305,105 @@ def read_checkpoint(ckpt: Path, off_policy: bool) -> dict[str, Any]:
     steps = state["num_timesteps"]
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
         raise ValueError(f"checkpoint file {path} is corrupt: num_timesteps = {steps!r}")
-    _check_zip(ckpt / MODEL_FILE)
-    _check_pickle(ckpt / VECNORM_FILE)
-    if off_policy and not (ckpt / REPLAY_FILE).is_file():
-        raise ValueError(f"checkpoint file {ckpt / REPLAY_FILE} is missing")
+    try:
+        artifacts.read_model(ckpt / MODEL_FILE)
+        artifacts.read_vecnormalize(ckpt / VECNORM_FILE)
+        if off_policy:
+            artifacts.check_replay_buffer(ckpt / REPLAY_FILE)
+    except ValueError as exc:
+        raise ValueError(f"checkpoint file {exc}") from None
     return state
 
 
-def model_files(path: Path, checkpoint: bool) -> tuple[Path, Path]:
-    """(model, statistics) of a run: the final ones unless ``checkpoint`` or unfinished, else
-    the newest checkpoint's."""
-    if not checkpoint and (path / MODEL_FILE).is_file():
-        return path / MODEL_FILE, path / VECNORM_FILE
+def has_final(path: Path) -> bool:
+    """True if the run finished (``run.json`` status ``"done"``) and its final files exist."""
+    try:
+        done = read_run(path).get("status") == "done"
+    except ValueError:
+        return False
+    return done and all((Path(path) / n).is_file() for n in (MODEL_FILE, VECNORM_FILE))
+
+
+def model_dir(path: str | Path, checkpoint: bool = False) -> Path:
+    """The folder whose ``model.pt`` and ``vecnormalize.json`` a run's policy is: the run itself
+    if it finished (:func:`has_final`) and not ``checkpoint``, else its newest checkpoint (so an
+    unfinished or interrupted final save gives the last complete state). ValueError if none."""
+    path = Path(path)
+    if not checkpoint and has_final(path):
+        return path
     ckpt = latest_checkpoint(path)
     if ckpt is None:
-        raise ValueError(f"run {path} has neither a final {MODEL_FILE} nor a checkpoint")
-    return ckpt / MODEL_FILE, ckpt / VECNORM_FILE
+        legacy = [n for n in LEGACY_FILES[:2] if (path / n).is_file()]
+        if legacy:
+            raise ValueError(
+                f"run {path} holds only SB3's pickled {' and '.join(legacy)} (an older layout): "
+                "unpickling can run code, so it is not loaded by default; convert it with "
+                "scripts/convert_models.py, or load it with allow_pickle=True (--unsafe-pickle) "
+                "if you trust its origin"
+            )
+        raise ValueError(
+            f"run {path} has neither a finished final {MODEL_FILE} nor a complete checkpoint"
+        )
+    return ckpt
+
+
+def legacy_dir(path: str | Path, checkpoint: bool = False) -> Path:
+    """The folder of a run's SB3-pickled model and statistics (:data:`LEGACY_FILES`), the final
+    ones unless ``checkpoint`` or missing; ValueError if there are none."""
+    path = Path(path)
+    names = LEGACY_FILES[:2]
+    if not checkpoint and all((path / n).is_file() for n in names):
+        return path
+    ckpt = latest_checkpoint(path)
+    if ckpt is not None and all((ckpt / n).is_file() for n in names):
+        return ckpt
+    raise ValueError(f"run {path} has no pickled {' and '.join(names)} to load")
 
 
 # ------------------------------------------------------------------ shipped policies
-#: What a shipped policy keeps of its run: enough for ``python -m baselines.evaluate --policy``.
-EXPORT_FILES = (RUN_JSON, MODEL_FILE, VECNORM_FILE)
+#: What a shipped policy keeps of its run: enough for ``python -m baselines.evaluate --policy``
+#: (run.json last: a folder whose run.json is there is complete).
+EXPORT_FILES = (MODEL_FILE, VECNORM_FILE, RUN_JSON)
+#: What one part of a shipped policy's folder name may contain.
+_NAME_PART = re.compile(r"[A-Za-z0-9_]+(?:[.-][A-Za-z0-9_]+)*")
 
 
 def export_name(run: dict[str, Any]) -> str:
-    """``<task>-<conditions>-<mode>-seed<k>``: a shipped policy's folder name (from run.json)."""
+    """``<task>-<conditions>-<mode>-seed<k>``: a shipped policy's folder name (from run.json);
+    ValueError unless every part is a plain name (letters, digits, ``_``, inner ``.``/``-``),
+    so the folder stays inside the export root."""
     c = run["config"]
-    return f"{c['task']}-{c['conditions'] or 'default'}-{c['mode']}-seed{c['seed']}"
+    parts = (c.get("task"), c.get("conditions") or "default", c.get("mode"), f"seed{c.get('seed')}")
+    bad = [p for p in parts if not isinstance(p, str) or not _NAME_PART.fullmatch(p)]
+    if bad:
+        raise ValueError(f"run.json config has parts {bad!r} that are not plain names")
+    return "-".join(parts)
 
 
 def export_run(path: str | Path, root: str | Path) -> Path:
     """Copy a finished run's final model, statistics and run.json (nothing else) to
-    ``root/<export_name>/``; returns that folder. ValueError if the run is unfinished."""
+    ``root/<export_name>/``, each file atomically and run.json last; returns that folder.
+    FormationError if the run is unfinished or its name would leave ``root``."""
+    from formation_envs.errors import FormationError
+
     src = Path(path)
     run = read_run(src)
     missing = [n for n in EXPORT_FILES if not (src / n).is_file()]
     if run.get("status") != "done" or missing:
-        from formation_envs.errors import FormationError
-
         raise FormationError(
             f"run {src} is not finished (status {run.get('status')!r}, missing "
             f"{missing}); only finished runs can be exported"
         )
-    dest = Path(root) / export_name(run)
+    try:
+        name = export_name(run)
+    except ValueError as exc:
+        raise FormationError(f"run {src} cannot be exported: {exc}") from None
+    dest = Path(root) / name
+    if dest.resolve().parent != Path(root).resolve():
+        raise FormationError(f"run {src} cannot be exported: {dest} leaves {root}")
     dest.mkdir(parents=True, exist_ok=True)
     for name in EXPORT_FILES:
-        shutil.copy2(src / name, dest / name)
+        atomic_copy(src / name, dest / name)
     return dest
 
 

@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
-from formation_rl import curves, runs
+from formation_rl import artifacts, curves, runs
 from formation_rl.algorithms import algo_class, get_algorithm, model_kwargs
 from formation_rl.config import (
     ENV_SEED_STRIDE,
@@ -150,10 +150,12 @@ def validate_run(cfg: TrainConfig, out: Path, *, resume: bool, overwrite: bool =
     file; nothing is touched): a fresh run's ``out`` (:func:`~formation_rl.runs.check_fresh_out`),
     or a resumed run's checkpoint and target."""
     out = Path(out)
+    runs.check_unlocked(out)
     if not resume:
         runs.check_fresh_out(out, overwrite)
         return
     saved = runs.read_run(out)
+    runs.check_writable(out, "--resume")
     ckpt = runs.latest_checkpoint(out)
     if ckpt is None:
         raise ValueError(f"--resume: {out} has no complete checkpoint to resume from")
@@ -288,10 +290,10 @@ class Trainer:
             self.curve_point(model, steps)
 
         def save_files(tmp: Path) -> None:
-            model.save(tmp / runs.MODEL_FILE)
-            self.venv.save(tmp / runs.VECNORM_FILE)
+            artifacts.save_model(model, tmp / runs.MODEL_FILE, self.cfg.algo)
+            artifacts.save_vecnormalize(self.venv, tmp / runs.VECNORM_FILE)
             if get_algorithm(self.cfg.algo).off_policy:
-                model.save_replay_buffer(tmp / runs.REPLAY_FILE)
+                artifacts.save_replay_buffer(model, tmp / runs.REPLAY_FILE)
             self.flush_episodes()
 
         state = {
@@ -336,9 +338,9 @@ class Trainer:
         self.reset_num_timesteps = True
 
     def resume(self) -> None:
-        """Continue from the newest checkpoint (checked by :func:`validate_run`)."""
-        from formation_rl.normalize import FastVecNormalize
-
+        """Continue from the newest checkpoint (checked by :func:`validate_run`): the env and
+        model rebuilt as :meth:`start` builds them, then the checkpoint's numbers copied in
+        (:mod:`formation_rl.artifacts`; nothing is unpickled)."""
         ckpt = runs.latest_checkpoint(self.out)
         if ckpt is None:
             raise ValueError(f"--resume: {self.out} has no complete checkpoint to resume from")
@@ -356,13 +358,16 @@ class Trainer:
             )
         self.last_checkpoint = steps
         curves.truncate_curves(self.out, steps)
-        self.venv = FastVecNormalize.load(str(ckpt / runs.VECNORM_FILE), make_base_env(self.cfg))
+        self.venv = make_train_env(self.cfg)
+        vn_path, model_path = ckpt / runs.VECNORM_FILE, ckpt / runs.MODEL_FILE
+        artifacts.apply_vecnormalize(self.venv, artifacts.read_vecnormalize(vn_path), vn_path)
         self.venv.training = True
-        self.model = algo_class(self.cfg.algo).load(
-            str(ckpt / runs.MODEL_FILE), env=self.venv, device="cpu"
+        self.model = make_model(self.cfg, self.venv, self.out)
+        artifacts.apply_model(
+            self.model, artifacts.read_model(model_path), self.cfg.algo, model_path
         )
-        if (ckpt / runs.REPLAY_FILE).is_file():
-            self.model.load_replay_buffer(ckpt / runs.REPLAY_FILE)
+        if get_algorithm(self.cfg.algo).off_policy:
+            artifacts.load_replay_buffer(self.model, ckpt / runs.REPLAY_FILE)
         fresh = self.cfg.seed + steps  # new episodes after the restart: a fresh, fixed seed
         self.model.set_random_seed(fresh)
         seed_envs(self.venv, self.cfg, fresh)
@@ -393,15 +398,19 @@ class Trainer:
             self.train_seconds += self._elapsed()
         if self.stop_after is not None and model.num_timesteps < self.target:
             return False
-        if self.cfg.curve_episodes and model.num_timesteps > self.last_checkpoint:
-            t = time.perf_counter()
-            self.curve_point(model, int(model.num_timesteps))  # the final policy's point
-            self.eval_seconds += time.perf_counter() - t
-        model.save(self.out / runs.MODEL_FILE)
-        self.venv.save(self.out / runs.VECNORM_FILE)
-        self.flush_episodes()
-        self.write_run("done", model.num_timesteps)
+        self.save_final(model)
         return True
+
+    def save_final(self, model) -> None:
+        """The final save (crash-safe, :mod:`formation_rl.runs`): a checkpoint of the final
+        step (with the final policy's curve point), then its model and statistics copied to
+        the run's top level one file at a time, then ``run.json`` with status ``"done"``."""
+        if model.num_timesteps > self.last_checkpoint or runs.latest_checkpoint(self.out) is None:
+            self.checkpoint(model)
+        ckpt = runs.latest_checkpoint(self.out)
+        for name in (runs.MODEL_FILE, runs.VECNORM_FILE):
+            runs.atomic_copy(ckpt / name, self.out / name)
+        self.write_run("done", model.num_timesteps)
 
 
 def _torch_threads() -> int:
@@ -445,21 +454,32 @@ def run(
     out = Path(out)
     threads = check_torch_threads(torch_threads)
     validate_run(cfg, out, resume=resume, overwrite=overwrite)
-    torch.set_num_threads(threads)
-    tr = Trainer(cfg, out, progress=progress, stop_after=stop_after, on_curve_point=on_curve_point)
-    if resume:
-        tr.resume()
-    else:
-        tr.start(overwrite)
-    done = tr.learn()
-    info = runs.read_run(out)
-    if not done:
-        print(
-            f"stopped at {info['num_timesteps']} steps; continue with "
-            f"python train.py --resume {out}",
-            file=sys.stderr,
+    with runs.lock_run(out):  # one writer (RunLockedError for a second process)
+        validate_run(cfg, out, resume=resume, overwrite=overwrite)  # as it is now, locked
+        torch.set_num_threads(threads)
+        tr = Trainer(
+            cfg, out, progress=progress, stop_after=stop_after, on_curve_point=on_curve_point
         )
-        return info
+        if resume:
+            tr.resume()
+        else:
+            tr.start(overwrite)
+        done = tr.learn()
+        info = runs.read_run(out)
+        if done:
+            _finish(cfg, out, info, evaluate)
+        else:
+            print(
+                f"stopped at {info['num_timesteps']} steps; continue with "
+                f"python train.py --resume {out}",
+                file=sys.stderr,
+            )
+    return info
+
+
+def _finish(cfg: TrainConfig, out: Path, info: dict[str, Any], evaluate: bool) -> None:
+    """The finished run's curves and (``evaluate``) its comparison with the baseline (printed,
+    written to ``evaluation.md``/``.csv`` and added to ``info``)."""
     curves.plot_curves(out)
     if evaluate:
         from baselines.metrics import markdown_table, write_csv
@@ -472,7 +492,6 @@ def run(
             f"{cfg.eval_episodes} episodes, seeds {EVAL_SEED}…\n\n"
         )
         print(head + table, end="")
-        (out / runs.EVALUATION_MD).write_text(head + table)
+        runs.atomic_write(out / runs.EVALUATION_MD, head + table)
         write_csv(out / runs.EVALUATION_CSV, csv_rows)
         info["comparison"] = csv_rows
-    return info

@@ -172,9 +172,9 @@ def _copy(run: Path, tmp_path: Path) -> tuple[Path, Path]:
     [
         (lambda c: (c / "state.json").write_text("{not json"), "state.json"),
         (lambda c: (c / "state.json").write_text('{"num_timesteps": 512}'), "state.json"),
-        (lambda c: (c / "model.zip").write_bytes(b"PK\x03\x04 truncated"), "model.zip"),
-        (lambda c: (c / "model.zip").unlink(), "model.zip"),
-        (lambda c: (c / "vecnormalize.pkl").write_bytes(b"\x80\x04garbage"), "vecnormalize.pkl"),
+        (lambda c: (c / "model.pt").write_bytes(b"PK\x03\x04 truncated"), "model.pt"),
+        (lambda c: (c / "model.pt").unlink(), "model.pt"),
+        (lambda c: (c / "vecnormalize.json").write_bytes(b"\x80\x04garbage"), "vecnormalize.json"),
     ],
 )
 def test_resume_from_a_corrupt_checkpoint_is_a_clear_error(

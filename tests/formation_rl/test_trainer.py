@@ -14,20 +14,17 @@ from rl_helpers import MAX_STEPS  # noqa: E402
 
 from formation_envs.env import FormationParallelEnv  # noqa: E402
 from formation_rl import trainer  # noqa: E402
-from formation_rl.algorithms import algo_class  # noqa: E402
+from formation_rl.artifacts import read_model  # noqa: E402
 from formation_rl.cli import main  # noqa: E402
 from formation_rl.config import ENV_SEED_STRIDE, TrainConfig  # noqa: E402
 from formation_rl.policy import load_run_policy  # noqa: E402
-from formation_rl.runs import latest_checkpoint, read_csv, read_run  # noqa: E402
+from formation_rl.runs import latest_checkpoint, read_csv  # noqa: E402
 
 torch.set_num_threads(1)
 
 
 def _params(run_dir):
-    model = algo_class(read_run(run_dir)["config"]["algo"]).load(
-        str(run_dir / "model.zip"), device="cpu"
-    )
-    return {k: v.clone() for k, v in model.policy.state_dict().items()}
+    return {k: v.clone() for k, v in read_model(run_dir / "model.pt")["params"]["policy"].items()}
 
 
 def test_ppo_run_writes_everything_and_compares(ppo_run):
@@ -35,8 +32,8 @@ def test_ppo_run_writes_everything_and_compares(ppo_run):
     assert info["status"] == "done" and info["num_timesteps"] == 1024
     assert info["steps_per_second"] > 0 and info["action_map"]["bound"] == 2.0
     for name in (
-        "model.zip",
-        "vecnormalize.pkl",
+        "model.pt",
+        "vecnormalize.json",
         "curve.csv",
         "eval_curve.csv",
         "learning_curve.png",
@@ -122,7 +119,7 @@ def test_resume_continues_the_step_count(tmp_path, tiny_train):
     ckpt = latest_checkpoint(out)
     state = json.loads((ckpt / "state.json").read_text())
     assert state["num_timesteps"] == 1024  # the newest rollout boundary before the kill
-    assert not (out / "model.zip").exists()
+    assert not (out / "model.pt").exists()
     logged = read_csv(out / "curve.csv")
     assert logged and max(r["timesteps"] for r in logged) <= 1024
     info = main(["--resume", str(out), "--no-progress", "--no-eval"])
