@@ -28,8 +28,8 @@ This script is a thin command line over the installed :mod:`formation_rl` packag
   :mod:`formation_rl.tank`, docs/theory.md §8);
 * :mod:`formation_rl.trainer`: routes (parameter sharing or ``--centralised``), seeding,
   checkpoints, the run;
-* :mod:`formation_rl.runs`: the run directory (``run.json``, ``model.zip`` +
-  ``vecnormalize.pkl``, ``checkpoints/``, ``curve.csv``, ``eval_curve.csv``, ``tb/``,
+* :mod:`formation_rl.runs`: the run directory (``run.json``, ``model.pt`` +
+  ``vecnormalize.json``, ``checkpoints/``, ``curve.csv``, ``eval_curve.csv``, ``tb/``,
   ``evaluation.md``/``.csv``, ``learning_curve.png``);
 * :mod:`formation_rl.evaluation`: learning-curve points and the final comparison;
 * :mod:`formation_rl.policy`: a saved run as a policy (``baselines.evaluate --policy DIR``).

@@ -319,8 +319,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _run(args, argv, tasks, preset, conditions, env_kwargs, steps)
     except OSError as exc:  # e.g. a full disk while writing the results
         where = f"{exc.filename}: " if exc.filename else ""
-        print(f"error: {where}{exc.strerror or exc}", file=sys.stderr)
-        return 2
+        parser.exit(2, f"error: {where}{exc.strerror or exc}\n")
 
 
 def _run(args, argv, tasks, preset, conditions, env_kwargs, steps) -> int:

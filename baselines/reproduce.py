@@ -43,6 +43,8 @@ SWEEP_DTS: tuple[float, ...] = (0.05, 0.1, 0.2, 0.3, 0.5)
 #: Control periods of the env-vs-ODE comparison, and its time window (s).
 ODE_DTS: tuple[float, ...] = (0.04, 0.02, 0.01, 0.005)
 ODE_WINDOW = 5.0
+#: At most this many control steps in one pass over the examples (``--dt``/``--horizon-scale``).
+MAX_STEPS = 10_000_000
 DOCS_FIGURES = Path("figures") / "paper"
 
 _EVOLUTION = {  # figure file → (example keys, subtitles)
@@ -194,16 +196,48 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def check_args(args: argparse.Namespace) -> None:
+    """ValueError naming the argument: ``--dt`` and ``--horizon-scale`` finite and positive and
+    together at most :data:`MAX_STEPS` control steps per pass, ``--out`` (and with ``--docs``
+    ``--docs-dir``) writable directories."""
+    from formation_rl.runs import check_writable
+
+    if not (np.isfinite(args.dt) and args.dt > 0):
+        raise ValueError(f"--dt must be a finite number > 0, got {args.dt}")
+    if not (np.isfinite(args.horizon_scale) and args.horizon_scale > 0):
+        raise ValueError(f"--horizon-scale must be a finite number > 0, got {args.horizon_scale}")
+    dts = [args.dt, *((*SWEEP_DTS, *ODE_DTS) if args.checks or args.docs else ())]
+    need = max(_steps(dt, args.horizon_scale) for dt in dts)
+    if need > MAX_STEPS:
+        raise ValueError(
+            f"--dt {args.dt:g} with --horizon-scale {args.horizon_scale:g} asks for {need:,} "
+            f"control steps in one pass; at most {MAX_STEPS:,}"
+        )
+    check_writable(args.out, "--out")
+    if args.docs:
+        check_writable(args.docs_dir, "--docs-dir")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """CLI entry point."""
-    args = _parser().parse_args(argv)
+    """CLI entry point (``error: …``, exit status 2, for a bad argument or a failed write)."""
+    parser = _parser()
+    args = parser.parse_args(argv)
     if args.rigidity:
         print(rigidity_text(), end="")
         return 0
-    if not (np.isfinite(args.dt) and args.dt > 0):
-        raise SystemExit(f"error: --dt must be > 0, got {args.dt}")
-    if not (np.isfinite(args.horizon_scale) and args.horizon_scale > 0):
-        raise SystemExit(f"error: --horizon-scale must be > 0, got {args.horizon_scale}")
+    try:
+        check_args(args)
+    except ValueError as exc:
+        parser.error(str(exc))
+    try:
+        return _run(args, argv)
+    except OSError as exc:  # e.g. a full disk
+        where = f"{exc.filename}: " if exc.filename else ""
+        parser.exit(2, f"error: {where}{exc.strerror or exc}\n")
+
+
+def _run(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
+    """The checked run of :func:`main`."""
     checks = args.checks or args.docs
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)

@@ -19,9 +19,11 @@ on the same seeded episodes (``reset(seed=EVAL_SEED + j)``, ``baselines.evaluate
 per-episode results go to ``docs/data/rl_benchmark/<task>-<conditions>.csv`` (next to the
 page, committed with it: the page's data, and what a shipped policy must reproduce) and the page
 (:mod:`formation_rl.report`: goals, intervals, aggregates, curves, training cost, missing
-runs) is computed from them. ``--report-only`` trains nothing and lists unfinished runs as
-missing, so partial results can be committed as they come. A hand-written analysis between
-the markers ``<!-- analysis:start -->`` / ``<!-- analysis:end -->`` in an existing page is kept.
+runs) is computed from them. ``--report-only`` trains nothing; if a run is not finished it
+refuses (the page and its data would be rebuilt without it) unless ``--allow-missing`` is
+given, which lists unfinished runs as missing, so partial results can be committed as they
+come. A hand-written analysis between the markers ``<!-- analysis:start -->`` /
+``<!-- analysis:end -->`` in an existing page is kept.
 
 With ``--ray ADDRESS`` every run is a Ray task instead (``formation_rl.cluster``; ``local``
 starts Ray here): the runs train in parallel over the cluster's nodes into ``--runs`` (a
@@ -54,7 +56,7 @@ from formation_rl.action_maps import MODES, default_scales
 from formation_rl.algorithms import ALGOS
 from formation_rl.config import EVAL_SEED, TrainConfig
 from formation_rl.evaluation import env_fingerprint
-from formation_rl.runs import export_run, is_run_dir, latest_checkpoint, read_run
+from formation_rl.runs import check_writable, export_run, is_run_dir, latest_checkpoint, read_run
 
 #: The full benchmark of issue 15: all five tasks × {nominal, hard} × three modes × 3 seeds.
 DEFAULT_TASKS = list(TASKS)
@@ -107,13 +109,13 @@ def ensure_trained(cfg: TrainConfig, out: Path, reuse: bool) -> dict[str, Any]:
                     "the env changed since it was trained" if not same_env else "it is unfinished"
                 )
             )
-            raise SystemExit(f"error: --reuse but {out} cannot be reused: {why}")
+            raise ValueError(f"--reuse but {out} cannot be reused: {why}")
         if same_cfg and same_env and latest_checkpoint(out) is not None:
             return trainer.run(cfg, out, resume=True, progress=False, evaluate=False)
         if not same_env:
             print(f"{out}: the env changed since it was trained; retraining", file=sys.stderr)
     elif reuse:
-        raise SystemExit(f"error: --reuse but {out} has no run; train it first")
+        raise ValueError(f"--reuse but {out} has no run; train it first")
     return trainer.run(cfg, out, overwrite=True, progress=False, evaluate=False)
 
 
@@ -138,6 +140,13 @@ def check_args(args: argparse.Namespace) -> None:
             raise ValueError(f"{flag} {path} is a file, not a directory")
     if args.doc.is_dir():
         raise ValueError(f"--doc {args.doc} is a directory, not a file")
+    for flag, path in (
+        ("--runs", args.runs),
+        ("--export-models", args.export_models),
+        ("--doc", args.doc.parent),
+    ):
+        if path is not None:
+            check_writable(path, flag)
     base = train_args(args)
     for task, cond, mode in itertools.product(args.tasks, args.conditions, args.modes):
         run_config(base, task, cond, mode, min(args.seeds))
@@ -162,7 +171,7 @@ def train_all(jobs: list[tuple[TrainConfig, Path]], args: argparse.Namespace) ->
     try:
         cluster.train_runs(jobs, functools.partial(ensure_trained, reuse=args.reuse), ray)
     except cluster.ClusterError as exc:
-        raise SystemExit(f"error: {exc}") from None
+        raise ValueError(str(exc)) from None
 
 
 # =============================================================================== probes
@@ -404,7 +413,14 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument(
         "--report-only",
         action="store_true",
-        help="no training: the page from whatever runs are finished, the others listed missing",
+        help="no training: the page from the finished runs (every run must be finished, "
+        "unless --allow-missing)",
+    )
+    p.add_argument(
+        "--allow-missing",
+        action="store_true",
+        help="with --report-only: write the page and its data even if runs are unfinished "
+        "(they are listed missing; their rows leave the committed data)",
     )
     p.add_argument(
         "--export-models",
@@ -451,6 +467,14 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     args = parse_args(argv)
+    try:
+        return _main(args, argv)
+    except (ValueError, OSError) as exc:  # found once work started: no traceback
+        cli.fail(exc)
+
+
+def _main(args: argparse.Namespace, argv: Sequence[str] | None) -> dict[str, Any]:
+    """:func:`main` after the arguments are checked."""
     if args.force_stats:
         force_stats(args.episodes)
         return {}
@@ -458,7 +482,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     command = " ".join(
         [
             "python scripts/rl_benchmark.py",
-            *[a for a in given if a not in ("--reuse", "--report-only")],
+            *[a for a in given if a not in ("--reuse", "--report-only", "--allow-missing")],
         ]
     )
     base_args = train_args(args)
@@ -474,6 +498,15 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     ]
     if not args.report_only:
         train_all([(cfg, run_dir(args.runs, cfg)) for cfg in configs], args)
+    elif not args.allow_missing:
+        missing = [cfg.name for cfg in configs if not is_finished(cfg, run_dir(args.runs, cfg))]
+        if missing:
+            raise ValueError(
+                f"--report-only: {len(missing)} of {len(configs)} runs are not finished "
+                f"in {args.runs} ({', '.join(missing[:5])}{', …' if len(missing) > 5 else ''}); "
+                f"the page {args.doc} and its data would be rebuilt without them. Train them, "
+                "point --runs at the finished runs, or pass --allow-missing"
+            )
     for task in args.tasks:
         for cond in args.conditions:
             runs: dict[str, dict[int, Path | None]] = {}

@@ -28,7 +28,6 @@ import numpy as np
 from baselines.evaluate import BATCH, load_policy, make_env
 from baselines.rollout import rollout
 from formation_rl.config import EVAL_SEED, TrainConfig
-from formation_rl.policy import load_vecnormalize
 
 ROOT = Path(__file__).resolve().parents[1]
 #: The benchmark's evaluation episodes, seeds EVAL_SEED … (scripts/rl_benchmark.py).
@@ -38,11 +37,11 @@ EPISODES = 32
 def scale_row(model: Path, episodes: int) -> dict | None:
     """The terminal rewards of ``model``'s terminated evaluation episodes, in units of σ_R."""
     cfg = TrainConfig.from_dict(json.loads((model / "run.json").read_text())["config"])
-    vecnorm = load_vecnormalize(model / "vecnormalize.pkl")
-    sigma = float(np.sqrt(vecnorm.ret_rms.var + vecnorm.epsilon))
-    clip = float(vecnorm.clip_reward)
     env = make_env(cfg.task, cfg.preset, cfg.conditions, **cfg.env_kwargs)
     policy = load_policy(str(model), env)
+    vecnorm = policy.vecnorm  # the run's statistics (training=False)
+    sigma = float(np.sqrt(vecnorm.ret_rms.var + vecnorm.epsilon))
+    clip = float(vecnorm.clip_reward)
     traces = rollout(env, policy, range(EVAL_SEED, EVAL_SEED + episodes), max_batch=BATCH)
     env.close()
     ends = [t for t in traces if t.terminated]
@@ -69,11 +68,11 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     models = sorted({Path(m) for pattern in args.models for m in glob.glob(pattern)})
     models = [
-        m for m in models if (m / "run.json").is_file() and (m / "vecnormalize.pkl").is_file()
+        m for m in models if (m / "run.json").is_file() and (m / "vecnormalize.json").is_file()
     ]
     if not models:
         print(
-            f"error: no model directory (run.json + vecnormalize.pkl) in {args.models}",
+            f"error: no model directory (run.json + vecnormalize.json) in {args.models}",
             file=sys.stderr,
         )
         return 2

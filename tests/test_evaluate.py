@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import math
+from pathlib import Path
 
 import imageio.v3 as iio
 import numpy as np
@@ -229,16 +230,28 @@ def test_cli_names_an_empty_run_json(tmp_path, capsys):
     assert str(run / "run.json") in err and "empty or not valid JSON" in err
 
 
+SHIPPED = Path(__file__).resolve().parents[1] / "models" / "distance-hard-residual-seed0"
+
+
+def _shipped_copy(tmp_path):
+    pytest.importorskip("stable_baselines3")
+    import shutil
+
+    return Path(shutil.copytree(SHIPPED, tmp_path / "run"))
+
+
 def test_cli_names_a_missing_vecnormalize(tmp_path, capsys):
-    run = _fake_run(tmp_path / "run", run_json='{"config": {}}', vecnorm=None)
+    run = _shipped_copy(tmp_path)
+    (run / "vecnormalize.json").unlink()
     err = _cli_error(capsys, ["--task", "distance", "--policy", str(run)])
-    assert str(run / "vecnormalize.pkl") in err and "missing" in err
+    assert str(run / "vecnormalize.json") in err and "missing" in err
 
 
 def test_cli_names_a_corrupt_vecnormalize(tmp_path, capsys):
-    run = _fake_run(tmp_path / "run", run_json='{"config": {}}', vecnorm=b"not a pickle")
+    run = _shipped_copy(tmp_path)
+    (run / "vecnormalize.json").write_bytes(b"not json")
     err = _cli_error(capsys, ["--task", "distance", "--policy", str(run)])
-    assert str(run / "vecnormalize.pkl") in err and "corrupt" in err
+    assert str(run / "vecnormalize.json") in err and "corrupt" in err
 
 
 def test_cli_rejects_out_pointing_at_a_file_before_evaluating(tmp_path, capsys, monkeypatch):

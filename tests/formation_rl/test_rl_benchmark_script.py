@@ -100,9 +100,9 @@ def check_pipeline(tmp_path: Path, tasks, conditions, modes) -> None:
             for mode in modes:
                 exported = models / f"{task}-{cond}-{mode}-seed0"
                 assert sorted(p.name for p in exported.iterdir()) == [
-                    "model.zip",
+                    "model.pt",
                     "run.json",
-                    "vecnormalize.pkl",
+                    "vecnormalize.json",
                 ]
                 # the shipped policy reproduces the benchmark's episodes exactly
                 costs = evaluate_exported(tmp_path, exported, task, cond)
@@ -112,16 +112,23 @@ def check_pipeline(tmp_path: Path, tasks, conditions, modes) -> None:
     # refuses to train); --report-only trains nothing and marks the missing runs
     doc.write_text(text.replace("_(no analysis written yet)_", "KEEP ME"))
     run_dirs = [tmp_path / "runs" / f"{tasks[0]}-{conditions[0]}-ppo-{m}-seed0" for m in modes]
-    stamps = [(d / "model.zip").stat().st_mtime_ns for d in run_dirs]
+    stamps = [(d / "model.pt").stat().st_mtime_ns for d in run_dirs]
     assert bench.main([*tiny_argv(tmp_path, tasks, conditions, modes), "--reuse"]) == results
-    assert [(d / "model.zip").stat().st_mtime_ns for d in run_dirs] == stamps
+    assert [(d / "model.pt").stat().st_mtime_ns for d in run_dirs] == stamps
     run0, stamp = run_dirs[0], stamps[0]
     bench.main(
-        [*tiny_argv(tmp_path, tasks, conditions, modes), "--seeds", "0", "1", "--report-only"]
+        [
+            *tiny_argv(tmp_path, tasks, conditions, modes),
+            "--seeds",
+            "0",
+            "1",
+            "--report-only",
+            "--allow-missing",
+        ]
     )
     after = doc.read_text()
     assert "KEEP ME" in after
-    assert (run0 / "model.zip").stat().st_mtime_ns == stamp
+    assert (run0 / "model.pt").stat().st_mtime_ns == stamp
     assert not (tmp_path / "runs" / f"{tasks[0]}-{conditions[0]}-ppo-{modes[0]}-seed1").exists()
     assert f"- {tasks[0]} / {conditions[0]}: " in after and f"{modes[0]} seed 1" in after
 

@@ -160,7 +160,7 @@ def test_the_lock_has_one_holder_and_names_it(tmp_path):
     out = tmp_path / "run"
     with runs.lock_run(out):
         runs.check_unlocked(out)  # the holder itself may go on writing
-        other = "from formation_rl import runs; runs.check_unlocked(%r)" % str(out)
+        other = f"from formation_rl import runs; runs.check_unlocked({str(out)!r})"
         r = subprocess.run([sys.executable, "-c", other], capture_output=True, text=True)
         assert r.returncode != 0
         assert f"is being written by another process (pid {os.getpid()})" in r.stderr
