@@ -37,6 +37,8 @@ from formation_rl.tank import EnergyTanks, make_tanks
 Array = np.ndarray
 #: The run.json entries a policy needs besides ``config``.
 RUN_KEYS = ("env_args", "action_map", "n_agents", "obs_size")
+#: The ``config`` entries that define the model (no default stands in for them).
+CONFIG_KEYS = ("task", "conditions", "algo", "mode", "n_envs", "centralised", "augment", "hparams")
 
 
 @dataclass
@@ -125,6 +127,7 @@ def run_config(path: Path, run: dict[str, Any]):
 
     where = path / runs.RUN_JSON
     missing = [k for k in RUN_KEYS if k not in run]
+    missing += [f"config.{k}" for k in CONFIG_KEYS if k not in run["config"]]
     if missing:
         raise ValueError(f"{where} is corrupt: missing {missing}")
     try:

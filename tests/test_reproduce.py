@@ -118,8 +118,46 @@ def test_signed_errors_follow_constraint_order():
     np.testing.assert_allclose(run.errors[:, 3:5], bear[:, 0])
 
 
-def test_bad_arguments_are_rejected():
-    with pytest.raises(SystemExit, match="--dt"):
-        reproduce.main(["--dt", "-1", "--no-progress"])
-    with pytest.raises(SystemExit, match="--horizon-scale"):
-        reproduce.main(["--horizon-scale", "0", "--no-progress"])
+@pytest.fixture
+def no_work(monkeypatch):
+    def forbidden(*args, **kwargs):
+        raise AssertionError("examples ran before the bad argument was reported")
+
+    monkeypatch.setattr(reproduce, "run_example", forbidden)
+
+
+@pytest.mark.parametrize(
+    ("argv", "needle"),
+    [
+        (["--dt", "-1"], "--dt must be a finite number > 0"),
+        (["--dt", "0"], "--dt must be a finite number > 0"),
+        (["--dt", "nan"], "--dt must be a finite number > 0"),
+        (["--dt", "1e-9"], "control steps in one pass"),
+        (["--horizon-scale", "0"], "--horizon-scale must be a finite number > 0"),
+        (["--horizon-scale", "inf"], "--horizon-scale must be a finite number > 0"),
+        (["--horizon-scale", "1e9"], "control steps in one pass"),
+    ],
+)
+def test_bad_arguments_are_errors_with_status_2_before_any_work(
+    tmp_path, capsys, no_work, argv, needle
+):
+    with pytest.raises(SystemExit) as exc:
+        reproduce.main([*argv, "--out", str(tmp_path / "out"), "--no-progress"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "error: " in err and needle in err and "Traceback" not in err
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("flag", ["--out", "--docs-dir"])
+def test_output_folders_under_a_file_are_refused_before_any_work(tmp_path, capsys, no_work, flag):
+    (tmp_path / "afile").write_text("x")
+    paths = {"--out": tmp_path / "out", "--docs-dir": tmp_path / "docs"}
+    paths[flag] = tmp_path / "afile" / "sub"
+    argv = [a for k, v in paths.items() for a in (k, str(v))]
+    with pytest.raises(SystemExit) as exc:
+        reproduce.main([*argv, "--docs", "--no-progress"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert f"error: {flag}" in err and "is a file" in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"]
