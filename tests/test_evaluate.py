@@ -243,14 +243,14 @@ def _shipped_copy(tmp_path):
 def test_cli_names_a_missing_vecnormalize(tmp_path, capsys):
     run = _shipped_copy(tmp_path)
     (run / "vecnormalize.json").unlink()
-    err = _cli_error(capsys, ["--task", "distance", "--policy", str(run)])
+    err = _cli_error(capsys, ["--task", "distance", "--conditions", "hard", "--policy", str(run)])
     assert str(run / "vecnormalize.json") in err and "missing" in err
 
 
 def test_cli_names_a_corrupt_vecnormalize(tmp_path, capsys):
     run = _shipped_copy(tmp_path)
     (run / "vecnormalize.json").write_bytes(b"not json")
-    err = _cli_error(capsys, ["--task", "distance", "--policy", str(run)])
+    err = _cli_error(capsys, ["--task", "distance", "--conditions", "hard", "--policy", str(run)])
     assert str(run / "vecnormalize.json") in err and "corrupt" in err
 
 
