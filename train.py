@@ -36,7 +36,9 @@ This script is a thin command line over the installed :mod:`formation_rl` packag
 
 Progress: a tqdm bar on stderr; ``tensorboard --logdir runs/<name>/tb`` shows SB3's training
 scalars and the ``eval/`` curve points. ``--resume DIR`` reloads the newest checkpoint and
-continues the step count; only the steps since that checkpoint are lost.
+continues the step count; only the steps since that checkpoint are lost. A run directory has
+one writer (a second ``train.py`` into it is ``error: … is being written by another
+process``), and nothing in it is unpickled (README, "What loading a run directory executes").
 """
 
 from formation_rl.cli import main

@@ -3,7 +3,8 @@
 Every argument is validated before any work is done: a bad value, an ``--out`` that is a file
 or already holds a run (without ``--overwrite``), or a ``--resume`` whose checkpoint is missing
 or corrupt, or whose flags contradict the saved run, is ``error: …`` (exit status 2) naming
-the argument or file, with nothing created on disk.
+the argument or file, with nothing created on disk. A failure once work has started (another
+process writing the run, a full disk) is ``error: …`` with exit status 2 too (:func:`fail`).
 """
 
 from __future__ import annotations

@@ -430,7 +430,8 @@ def render_page(
         "# Residual RL vs pure RL vs the paper's baseline\n",
         f"Regenerate this page (trains only what is missing, reuses finished runs):\n\n"
         f"    {command}\n\n"
-        f"From the finished runs only, without training (missing runs are listed):\n\n"
+        f"From the finished runs only, without training (refused if a run is unfinished; "
+        f"add --allow-missing to list those as missing):\n\n"
         f"    {command} --report-only\n",
         setup,
     ]

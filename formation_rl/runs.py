@@ -305,6 +305,11 @@ def read_checkpoint(ckpt: Path, off_policy: bool) -> dict[str, Any]:
     steps = state["num_timesteps"]
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
         raise ValueError(f"checkpoint file {path} is corrupt: num_timesteps = {steps!r}")
+    if not (ckpt / MODEL_FILE).exists() and (ckpt / LEGACY_FILES[0]).is_file():
+        raise ValueError(
+            f"checkpoint {ckpt} holds SB3's pickled {LEGACY_FILES[0]} (an older layout), which "
+            "is not unpickled; convert the run with scripts/convert_models.py if you trust it"
+        )
     try:
         artifacts.read_model(ckpt / MODEL_FILE)
         artifacts.read_vecnormalize(ckpt / VECNORM_FILE)
@@ -341,6 +346,9 @@ def model_dir(path: str | Path, checkpoint: bool = False) -> Path:
                 "scripts/convert_models.py, or load it with allow_pickle=True (--unsafe-pickle) "
                 "if you trust its origin"
             )
+        missing = [str(path / n) for n in (MODEL_FILE, VECNORM_FILE) if not (path / n).is_file()]
+        if missing and (path / MODEL_FILE).is_file():
+            raise ValueError(f"{' and '.join(missing)} is missing, and the run has no checkpoint")
         raise ValueError(
             f"run {path} has neither a finished final {MODEL_FILE} nor a complete checkpoint"
         )
