@@ -493,5 +493,7 @@ def _finish(cfg: TrainConfig, out: Path, info: dict[str, Any], evaluate: bool) -
         )
         print(head + table, end="")
         runs.atomic_write(out / runs.EVALUATION_MD, head + table)
-        write_csv(out / runs.EVALUATION_CSV, csv_rows)
+        tmp = out / f".{runs.EVALUATION_CSV}.tmp"
+        write_csv(tmp, csv_rows)
+        os.replace(tmp, out / runs.EVALUATION_CSV)
         info["comparison"] = csv_rows
