@@ -255,3 +255,36 @@ def test_a_crash_in_the_final_save_leaves_a_loadable_run(ppo_run, tmp_path, monk
     assert runs.read_run(out)["status"] == "done" and runs.model_dir(out) == out
     assert runs.read_run(out)["num_timesteps"] == 2048
     load_run_policy(out)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("fraction", [0.5, 0.8, 0.95])
+def test_sigkill_at_any_moment_leaves_a_run_that_loads_or_resumes(tmp_path, fraction):
+    """A real SIGKILL of train.py at a moment spread over a measured run's length: whatever
+    was written is a run whose policy loads (the final model or a checkpoint) or, killed
+    before its first checkpoint, one that ``--resume`` refuses with ``error:``; a resume
+    then finishes it."""
+    import signal
+    import time
+
+    reference = tmp_path / "reference"
+    t0 = time.monotonic()
+    subprocess.run(_train_cmd(reference), cwd=ROOT, check=True, capture_output=True)
+    length = time.monotonic() - t0
+    out = tmp_path / "run"
+    proc = subprocess.Popen(_train_cmd(out), cwd=ROOT, stderr=subprocess.DEVNULL)
+    time.sleep(length * fraction)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    if not runs.is_run_dir(out):
+        return  # killed before anything was written
+    resume = [*_train_cmd(out)[:2], "--resume", str(out), "--no-progress", "--no-eval"]
+    if runs.latest_checkpoint(out) is None:
+        r = subprocess.run(resume, cwd=ROOT, capture_output=True, text=True)
+        assert r.returncode == 2 and "error: " in r.stderr and "Traceback" not in r.stderr
+        return
+    load_run_policy(out)
+    if runs.read_run(out)["status"] != "done":
+        subprocess.run(resume, cwd=ROOT, check=True, capture_output=True)
+    assert runs.read_run(out)["status"] == "done"
+    load_run_policy(out)
