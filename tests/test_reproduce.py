@@ -161,3 +161,29 @@ def test_output_folders_under_a_file_are_refused_before_any_work(tmp_path, capsy
     err = capsys.readouterr().err
     assert f"error: {flag}" in err and "is a file" in err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"]
+
+
+def test_a_read_only_out_is_refused_before_any_work(tmp_path, capsys, no_work, monkeypatch):
+    import errno
+    import tempfile
+
+    def refuse(*args, **kwargs):
+        raise OSError(errno.EROFS, "Read-only file system")
+
+    monkeypatch.setattr(tempfile, "TemporaryFile", refuse)  # root ignores permission bits
+    with pytest.raises(SystemExit) as exc:
+        reproduce.main(["--out", str(tmp_path / "out"), "--no-progress"])
+    assert exc.value.code == 2 and "error: --out" in capsys.readouterr().err
+
+
+def test_a_failed_write_during_the_work_is_an_error(tmp_path, capsys, monkeypatch):
+    import errno
+
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device", str(tmp_path / "out" / "x.png"))
+
+    monkeypatch.setattr(reproduce, "run_example", full)
+    with pytest.raises(SystemExit) as exc:
+        reproduce.main(["--out", str(tmp_path / "out"), "--no-progress"])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and "error: " in err and "No space left" in err

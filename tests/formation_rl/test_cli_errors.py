@@ -194,3 +194,33 @@ def test_a_run_of_another_task_is_refused_for_every_group(capsys, no_episodes):
     """The run fits the first task named but not the second: refused before any episode."""
     argv = ["--task", "distance", "angle", "--conditions", "hard", "--policy", str(SHIPPED)]
     refused(ev.main, argv, capsys, "trained on the distance task, not angle")
+
+
+def test_rl_benchmark_full_disk_is_an_error(tmp_path, capsys, monkeypatch):
+    bench = load_script("rl_benchmark")
+
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device", str(tmp_path / "d" / "x.csv"))
+
+    monkeypatch.setattr(bench.report, "write_episodes", full)
+    argv = ["--runs", str(tmp_path / "r"), "--doc", str(tmp_path / "d" / "p.md")]
+    argv += ["--tasks", "distance", "--conditions", "hard", "--episodes", "1"]
+    argv += ["--max-steps", "3", "--no-diagnostics", "--report-only", "--allow-missing"]
+    refused(bench.main, argv, capsys, "No space left")
+
+
+def test_report_only_refuses_to_rebuild_committed_results_from_nothing(tmp_path, capsys):
+    """A fresh clone has no runs: --report-only must not overwrite the committed page and its
+    data with a report of the baseline alone (issue 27, item 3)."""
+    bench = load_script("rl_benchmark")
+    doc = tmp_path / "docs" / "rl_benchmark.md"
+    data = bench.episodes_csv(doc, "distance", "hard")
+    data.parent.mkdir(parents=True)
+    doc.write_text("committed page")
+    data.write_text("committed rows")
+    argv = ["--runs", str(tmp_path / "runs"), "--doc", str(doc), "--report-only"]
+    argv += ["--tasks", "distance", "--conditions", "hard"]
+    refused(
+        bench.main, argv, capsys, "--report-only: 9 of 9 runs are not finished", "--allow-missing"
+    )
+    assert doc.read_text() == "committed page" and data.read_text() == "committed rows"
