@@ -43,6 +43,7 @@ from baselines.metrics import (
 )
 from baselines.passivity import PassivityController
 from baselines.rollout import rollout
+from formation_envs.seeding import check_seed
 from formation_envs.tasks import TASKS
 
 #: Episodes stepped at once in one batched engine (one policy call per step); more are chunked.
@@ -307,6 +308,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             check_episodes(args.episodes)
         except ValueError as exc:
             raise ValueError(f"--episodes must be a positive integer, got {args.episodes}") from exc
+        check_seed(args.seed, "--seed", optional=False)
+        last = args.seed + args.episodes - 1
+        check_seed(last, "--seed + --episodes - 1 (the last episode's seed)", optional=False)
         if args.out is not None:
             check_output_dir(args.out)
         if args.render is not None:

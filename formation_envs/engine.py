@@ -22,6 +22,7 @@ from formation_envs.constraints import einsum
 from formation_envs.core import FormationSim
 from formation_envs.errors import ActionError, ConfigError, ResetNeededError, did_you_mean
 from formation_envs.perturbations import Perturbations
+from formation_envs.seeding import check_seed
 
 Array = np.ndarray
 
@@ -219,8 +220,9 @@ class Engine:
 
     # ------------------------------------------------------------------ reset
     def seed(self, seed: int | None, index: int) -> None:
-        """Restart copy ``index``'s RNG stream from ``seed``."""
-        self.rngs[index] = np.random.default_rng(seed)
+        """Restart copy ``index``'s RNG stream from ``seed`` (:func:`~formation_envs.seeding.
+        check_seed`)."""
+        self.rngs[index] = np.random.default_rng(check_seed(seed))
 
     def reset(self, indices: Array | None = None, initial_positions: Array | None = None) -> Array:
         """Start new episodes in copies ``indices`` (default: all); returns their observations.

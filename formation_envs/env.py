@@ -28,6 +28,7 @@ from formation_envs.engine import (
 from formation_envs.errors import ActionError, ConfigError, ResetNeededError
 from formation_envs.observation import ObservationLayout
 from formation_envs.render import RenderMixin
+from formation_envs.seeding import check_seed
 
 Array = np.ndarray
 
@@ -197,7 +198,7 @@ class FormationParallelEnv(SingleEngineView, RenderMixin, ParallelEnv):
         self, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[dict[str, Array], dict[str, dict]]:
         if seed is not None:
-            self.engine.seed(seed, 0)
+            self.engine.seed(check_seed(seed), 0)
         options = check_reset_options(options, RESET_OPTIONS)
         obs = self.engine.reset(initial_positions=options.get("initial_positions"))[0]
         self.agents = list(self.possible_agents)

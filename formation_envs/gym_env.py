@@ -44,6 +44,7 @@ from formation_envs.engine import (
 )
 from formation_envs.errors import ActionError, ConfigError
 from formation_envs.render import RenderMixin
+from formation_envs.seeding import check_seed
 
 Array = np.ndarray
 
@@ -72,7 +73,7 @@ class FormationGymEnv(SingleEngineView, RenderMixin, gym.Env):
         self._renderer = None
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        super().reset(seed=seed)
+        super().reset(seed=check_seed(seed))  # gymnasium's seeding takes Python ints only
         self.engine.rngs[0] = self.np_random  # one RNG: gymnasium's, seeded by reset(seed=)
         options = check_reset_options(options, RESET_OPTIONS)
         obs = self.engine.reset(initial_positions=options.get("initial_positions"))

@@ -29,7 +29,8 @@ except ImportError as err:  # pragma: no cover - exercised only without the extr
 from formation_envs.config import EnvConfig, make_config
 from formation_envs.engine import Engine, StepResult
 from formation_envs.observation import ObservationLayout
-from formation_envs.vector import _check_num_copies, _check_seed
+from formation_envs.seeding import check_seed, copy_seed
+from formation_envs.vector import _check_num_copies
 
 Array = np.ndarray
 
@@ -66,6 +67,8 @@ class TorchRLFormationEnv(EnvBase):
     Seeding: ``set_seed(seed)`` (or ``seed=``) restarts copy k's stream from ``seed + k``, so
     copy k equals ``<task>_v0.parallel_env(...)`` reset with ``seed + k`` and given the same
     actions, across its automatic resets too (the single env's next ``reset()`` without a seed).
+    A seed is an integer in [0, 2**32) (:mod:`formation_envs.seeding`); copy seeds wrap around,
+    (``seed + k``) mod 2**32.
 
     Args:
         task: task name (``"distance"`` …).
@@ -171,10 +174,11 @@ class TorchRLFormationEnv(EnvBase):
 
     # ------------------------------------------------------------------ EnvBase API
     def _set_seed(self, seed: int | None) -> None:
-        """Restart copy k's RNG stream from ``seed + k`` (fresh entropy for ``None``)."""
-        seed = _check_seed(seed)
+        """Restart copy k's RNG stream from (``seed + k``) mod 2**32 (fresh entropy for
+        ``None``)."""
+        seed = check_seed(seed)
         for k in range(self.num_envs):  # B stream objects, not physics
-            self.engine.seed(None if seed is None else seed + k, k)
+            self.engine.seed(None if seed is None else copy_seed(seed, k), k)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
         if kwargs:

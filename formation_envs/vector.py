@@ -29,6 +29,8 @@ Seeding: copy c is seeded with ``seed + c`` and then draws every random start of
 from its own stream, so copy c of a batched run equals, exactly, a single environment
 (``<task>_v0.parallel_env`` or the gymnasium view) reset with ``seed + c`` and given the same
 actions — including across autoresets (the single env's next ``reset()`` without a seed).
+Seeds are integers in [0, 2**32) (:mod:`formation_envs.seeding`); copy seeds wrap around,
+(``seed + c``) mod 2**32, so a seed near the top stays valid for every copy.
 """
 
 from __future__ import annotations
@@ -58,6 +60,7 @@ from formation_envs.errors import (
     unknown_name,
 )
 from formation_envs.observation import ObservationLayout
+from formation_envs.seeding import check_seed, copy_seed
 
 Array = np.ndarray
 
@@ -87,14 +90,6 @@ def _resolve_num_copies(num_copies: Any, num_envs: Any) -> int:
         stacklevel=3,
     )
     return _check_num_copies(num_envs, "num_envs")
-
-
-def _check_seed(seed: Any, name: str = "seed") -> int | None:
-    if seed is None:
-        return None
-    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
-        raise ConfigError(f"{name} must be a non-negative integer or None, got {seed!r}")
-    return int(seed)
 
 
 class _BatchedTask:
@@ -154,18 +149,18 @@ class _BatchedTask:
         """True velocities q̇ of every copy, ``(B, N, d)`` (ground truth)."""
         return self.engine.sim.qdot.copy()
 
-    def _copy_seeds(self, seed: int | Sequence[int | None] | None) -> list[int | None]:
-        """``seed`` → one seed per copy: an int gives ``seed + c``, a list is taken as is."""
+    def _copy_seeds(self, seed: Any, per_copy: bool = False) -> list[int | None]:
+        """``seed`` → one seed per copy: an int s gives (s + c) mod 2**32
+        (:func:`~formation_envs.seeding.copy_seed`); with ``per_copy``, a list (tuple, 1-D
+        array) of one seed or ``None`` per copy is taken as is."""
         b = self.num_copies
-        if seed is None:
-            return [None] * b
-        if isinstance(seed, int | np.integer) and not isinstance(seed, bool):
-            s = _check_seed(seed)
-            return [s + c for c in range(b)]
-        seeds = list(seed)
-        if len(seeds) != b:
-            raise ConfigError(f"a list of seeds must have one per copy ({b}), got {len(seeds)}")
-        return [_check_seed(s, f"seed[{c}]") for c, s in enumerate(seeds)]
+        if per_copy and isinstance(seed, list | tuple | np.ndarray):
+            seeds = list(seed)
+            if len(seeds) != b:
+                raise ConfigError(f"a list of seeds must have one per copy ({b}), got {len(seeds)}")
+            return [check_seed(s, f"seed[{c}]") for c, s in enumerate(seeds)]
+        s = check_seed(seed)
+        return [None] * b if s is None else [copy_seed(s, c) for c in range(b)]
 
     def _reset_copies(
         self, indices: Array, seeds: Sequence[int | None], positions: Array | None = None
@@ -227,7 +222,8 @@ class _SharedPolicyVecEnv(_BatchedTask):
         task: task name (``"distance"`` …).
         num_copies: number of formation copies B (the VecEnv has ``B · N`` sub-environments).
             The old keyword ``num_envs=`` still means B, with a ``DeprecationWarning``.
-        seed: copy c is seeded with ``seed + c`` at the first :meth:`reset`.
+        seed: an integer in [0, 2**32) (:mod:`formation_envs.seeding`); copy c is seeded with
+            (``seed + c``) mod 2**32 at the first :meth:`reset`.
         threads: threads of the engine's fused pass for large batches (default: the cores
             available; ``$FORMATION_ENVS_THREADS``); results do not depend on it.
         backend: the engine's fused pass, ``"numpy"``, ``"numba"`` or ``"auto"`` (default
@@ -280,8 +276,8 @@ class _SharedPolicyVecEnv(_BatchedTask):
 
     # ---------------------------------------------------------------- seeding / reset
     def seed(self, seed: int | None = None) -> list[int | None]:
-        """Seed copy c with ``seed + c`` at the next :meth:`reset` (SB3 semantics); returns the
-        seed of every sub-environment (the agents of a copy share its seed)."""
+        """Seed copy c with (``seed + c``) mod 2**32 at the next :meth:`reset` (SB3 semantics);
+        returns the seed of every sub-environment (the agents of a copy share its seed)."""
         if seed is None:
             seed = int(np.random.default_rng().integers(0, np.iinfo(np.uint32).max))
         self._pending_seeds = self._copy_seeds(seed)
@@ -492,8 +488,9 @@ class FormationVectorEnv(_BatchedTask, VectorEnv):
 
     Args:
         task: task name; num_envs: B (gymnasium's name; ``num_copies`` is the same number);
-        seed: copy c is seeded with ``seed + c`` at the first :meth:`reset` (unless ``reset``
-        is given a seed); autoreset_mode: an ``AutoresetMode`` or its value (``"SameStep"`` …);
+        seed: an integer in [0, 2**32); copy c is seeded with (``seed + c``) mod 2**32 at the
+        first :meth:`reset` (unless ``reset`` is given a seed); autoreset_mode: an
+        ``AutoresetMode`` or its value (``"SameStep"`` …);
         max_episode_steps: gymnasium's name of ``max_steps`` (``gym.make_vec`` passes the
         registered one unless you give it); threads: threads of the engine's fused pass for
         large batches (default: the cores available; ``$FORMATION_ENVS_THREADS``), results do
@@ -551,7 +548,7 @@ class FormationVectorEnv(_BatchedTask, VectorEnv):
         # NEXT_STEP: copies to reset at the next step; DISABLED: copies that ended
         self._ended = np.zeros(self.num_copies, dtype=bool)
         if seed is not None:
-            self._pending_seeds = self._copy_seeds(_check_seed(seed))
+            self._pending_seeds = self._copy_seeds(seed)
 
     def reset(
         self,
@@ -559,13 +556,15 @@ class FormationVectorEnv(_BatchedTask, VectorEnv):
         seed: int | Sequence[int | None] | None = None,
         options: dict[str, Any] | None = None,
     ) -> tuple[Array, dict[str, Any]]:
-        """Reset all copies (or ``options["reset_mask"]``'s); seed: int → ``seed + c``, or one
-        per copy. ``options["initial_positions"]`` (N, d) fixes the start of the reset copies.
+        """Reset all copies (or ``options["reset_mask"]``'s); seed: an int s → (s + c) mod 2**32,
+        or a list of one per copy (gymnasium's convention; each an int in [0, 2**32) or
+        ``None``). ``options["initial_positions"]`` (N, d) fixes the start of the reset copies.
         """
         options = check_reset_options(options, ("reset_mask", *RESET_OPTIONS))
         if seed is not None:
-            super().reset(seed=seed if isinstance(seed, int | np.integer) else None)
-            seeds = self._copy_seeds(seed)
+            seeds = self._copy_seeds(seed, per_copy=True)
+            per_copy = isinstance(seed, list | tuple | np.ndarray)
+            super().reset(seed=None if per_copy else seeds[0])  # gymnasium's: Python ints only
         else:
             seeds = self._pending_seeds
         self._pending_seeds = [None] * self.num_copies

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field, fields
 from typing import Any
 
 from formation_envs.cost_shares import check_local_weight
+from formation_envs.seeding import SEED_LIMIT, check_seed
 from formation_rl.action_maps import MODES, make_action_map
 from formation_rl.algorithms import ALGOS, check_hparams, resolve_hparams
 
@@ -49,8 +50,24 @@ def check_torch_threads(threads: Any) -> int:
     return n
 
 
-#: Formation copy c of a run with --seed k is seeded ENV_SEED_STRIDE · k + c.
+#: Formation copy c of a run with --seed k is seeded ENV_SEED_STRIDE · k + c (:func:`env_seed`).
 ENV_SEED_STRIDE = 1000
+
+
+def env_seed(seed: int) -> int:
+    """The env seed of run seed k: ENV_SEED_STRIDE · (k mod ⌊2**32 / ENV_SEED_STRIDE⌋), so that
+    copy c < ENV_SEED_STRIDE gets env_seed + c < 2**32 (run seeds below 4294967, every
+    realistic one, get ENV_SEED_STRIDE · k; those above share the env streams of k mod 4294967
+    but not the learner's seed)."""
+    return ENV_SEED_STRIDE * (seed % (SEED_LIMIT // ENV_SEED_STRIDE))
+
+
+def resume_seed(seed: int, steps: int) -> int:
+    """The seed of a run seeded k resumed after ``steps`` steps: (k + steps) mod 2**32 (a valid
+    seed for every run seed, as SB3 and numpy need)."""
+    return (seed + steps) % SEED_LIMIT
+
+
 #: VecNormalize's bound on a normalised reward, |r / σ_R| ≤ REWARD_CLIP (SB3's default). It also
 #: bounds the rest-of-horizon charge of a terminated episode as the learner sees it
 #: (scripts/termination_scale.py, docs/rl_benchmark.md); --reward-clip changes it.
@@ -117,8 +134,7 @@ class TrainConfig:
             raise ValueError(
                 f"--n-envs must be ≤ {ENV_SEED_STRIDE} (seed layout), got {self.n_envs}"
             )
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            raise ValueError(f"--seed must be a non-negative integer, got {self.seed!r}")
+        self.seed = check_seed(self.seed, "--seed", optional=False)
         if self.checkpoint_every is not None and self.checkpoint_every < 1:
             raise ValueError(f"--checkpoint-every must be ≥ 1, got {self.checkpoint_every}")
         if self.reward_clip is not None and not (

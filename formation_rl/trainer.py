@@ -12,8 +12,9 @@ per-agent rewards, ``--local-reward``); the centralised route's ``VecMonitor``. 
 the saved statistics with ``training=False``).
 
 **Seeding.** Seed k seeds torch/numpy/SB3 with k and formation copy c with
-``ENV_SEED_STRIDE · k + c``; two runs with the same arguments give identical parameters
-(single-threaded CPU). A resumed run reseeds with k + (checkpoint steps): it is reproducible
+``ENV_SEED_STRIDE · k + c`` (:func:`~formation_rl.config.env_seed`; k in [0, 2**32)); two runs
+with the same arguments give identical parameters (single-threaded CPU). A resumed run reseeds
+with (k + checkpoint steps) mod 2**32 (:func:`~formation_rl.config.resume_seed`): it is reproducible
 from its checkpoint, not bit-identical to an uninterrupted one (the episodes in progress
 restart).
 
@@ -42,6 +43,8 @@ from formation_rl.config import (
     REWARD_CLIP,
     TrainConfig,
     check_torch_threads,
+    env_seed,
+    resume_seed,
 )
 from formation_rl.evaluation import compare, env_fingerprint, episode_costs
 from formation_rl.policy import live_policy
@@ -118,8 +121,8 @@ def make_train_env(cfg: TrainConfig, normalizer: type | None = None):
 
 
 def seed_envs(venv, cfg: TrainConfig, seed: int) -> None:
-    """Copy c of the next reset gets ``ENV_SEED_STRIDE · seed + c``."""
-    venv.seed(ENV_SEED_STRIDE * seed)
+    """Copy c of the next reset gets ``env_seed(seed) + c`` (``ENV_SEED_STRIDE · seed + c``)."""
+    venv.seed(env_seed(seed))
 
 
 def make_model(cfg: TrainConfig, venv, out: Path | None = None, cls=None, **extra: Any):
@@ -363,7 +366,7 @@ class Trainer:
         )
         if (ckpt / runs.REPLAY_FILE).is_file():
             self.model.load_replay_buffer(ckpt / runs.REPLAY_FILE)
-        fresh = self.cfg.seed + steps  # new episodes after the restart: a fresh, fixed seed
+        fresh = resume_seed(self.cfg.seed, steps)  # new episodes after the restart: fresh, fixed
         self.model.set_random_seed(fresh)
         seed_envs(self.venv, self.cfg, fresh)
         self.reset_num_timesteps = False
