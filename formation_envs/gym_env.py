@@ -14,7 +14,9 @@ default horizon (``max_steps`` of the default configuration). When you change th
 Reward, termination, truncation (at ``max_steps``, handled by the env itself) and info keys are
 those of the PettingZoo form, and so are the action rules: a NaN, inf, out-of-bounds or non-real
 (complex, string, ``None``) entry raises ``ActionError`` naming its agent; ``step()`` before
-``reset()`` raises ``ResetNeededError``.
+``reset()`` raises ``ResetNeededError``, and so does ``step()`` after the episode ended
+(terminated or truncated) until the next ``reset()``, as in the PettingZoo and vector forms
+(gymnasium leaves that step undefined; its wrappers and vector envs never take it).
 
 Realistic conditions (``conditions=``, ``force_limit=`` …, docs/conditions.md) act inside the
 shared engine, as in the PettingZoo form. The action keeps its fixed size N · d: after an agent
@@ -42,7 +44,7 @@ from formation_envs.engine import (
     check_reset_options,
     render_fps,
 )
-from formation_envs.errors import ActionError, ConfigError
+from formation_envs.errors import ActionError, ConfigError, ResetNeededError
 from formation_envs.render import RenderMixin
 from formation_envs.seeding import check_seed
 
@@ -71,29 +73,37 @@ class FormationGymEnv(SingleEngineView, RenderMixin, gym.Env):
         bound = self.config.action_bound
         self.action_space = spaces.Box(-bound, bound, (n * d,), np.float32)
         self._renderer = None
+        self._ended = False  # the episode terminated or truncated: step() needs a reset()
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=check_seed(seed))  # gymnasium's seeding takes Python ints only
         self.engine.rngs[0] = self.np_random  # one RNG: gymnasium's, seeded by reset(seed=)
         options = check_reset_options(options, RESET_OPTIONS)
         obs = self.engine.reset(initial_positions=options.get("initial_positions"))
+        self._ended = False
         if self.render_mode == "human":
             self.render()
         return obs.reshape(-1), self._info(self.engine.infos())
 
     def step(self, action: Array):
+        if self._ended:
+            raise ResetNeededError(
+                "step() after the episode ended (terminated or truncated); call reset() first"
+            )
         n, d = self.config.n_agents, self.config.dim
         action = as_action_array(action, "action", (1, n, d))
         if action.shape != (n * d,):
             raise ActionError(f"action must have shape ({n * d},) (N·d forces), got {action.shape}")
         result = self.engine.step(action.reshape(1, n, d))
+        terminated, truncated = bool(result.terminated[0]), bool(result.truncated[0])
+        self._ended = terminated or truncated
         if self.render_mode == "human":
             self.render()
         return (
             result.observations[0].reshape(-1),
             float(result.rewards[0]),
-            bool(result.terminated[0]),
-            bool(result.truncated[0]),
+            terminated,
+            truncated,
             self._info(result.infos),
         )
 
