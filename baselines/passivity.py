@@ -29,7 +29,7 @@ All functions are batched over any leading axes: observations ``(..., N, size)``
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -406,12 +406,11 @@ class PassivityController:
         return u
 
     def __call__(self, observations: dict[str, Array]) -> dict[str, Array]:
-        names = list(observations)
-        unknown = [a for a in names if a not in self._index]
-        if unknown:
-            raise ValueError(f"unknown agents {unknown}; this controller drives {self.agents}")
-        index = np.array([self._index[a] for a in names], dtype=np.intp)
-        obs = np.stack([np.asarray(observations[a], dtype=float) for a in names])
+        """Forces ``{agent: (d,) float32}`` for the agents of ``observations`` (``{agent:
+        (size,)}``, any subset of the agents, as a PettingZoo env returns); ``{}`` → ``{}``."""
+        names, index, obs = self._stack(observations)
+        if not names:
+            return {}
         u = velocity_force(
             self.layout,
             obs,
@@ -426,3 +425,32 @@ class PassivityController:
         if self.bounds is not None:
             u = np.clip(u, self.bounds[0][index], self.bounds[1][index])
         return {a: u[k].astype(np.float32) for k, a in enumerate(names)}
+
+    def _stack(self, observations: dict[str, Array]) -> tuple[list[str], Array, Array]:
+        """The agents named, their indices and their observations stacked ``(K, size)``; a
+        TypeError or ValueError naming the agent of a non-numeric, wrongly shaped or
+        non-finite observation."""
+        if not isinstance(observations, Mapping):
+            raise TypeError(
+                "observations must be a dict agent -> observation (as the env returns; "
+                f"batch() takes arrays), got {type(observations).__name__}"
+            )
+        names = list(observations)
+        unknown = [a for a in names if a not in self._index]
+        if unknown:
+            raise ValueError(f"unknown agents {unknown}; this controller drives {self.agents}")
+        size = self.layout.size
+        rows = [np.asarray(observations[a]) for a in names]
+        for a, row in zip(names, rows, strict=True):
+            if row.dtype.kind not in "biuf":
+                raise TypeError(f"observations[{a!r}] must be real numbers, got dtype {row.dtype}")
+            if row.shape != (size,):
+                raise ValueError(
+                    f"observations[{a!r}] must have shape ({size},) (the layout's size), "
+                    f"got {row.shape}"
+                )
+        obs = np.array(rows, dtype=float).reshape(len(names), size)
+        if not np.isfinite(obs).all():
+            bad = [names[k] for k in np.flatnonzero(~np.isfinite(obs).all(axis=1))]
+            raise ValueError(f"observations of {bad} are not finite (NaN or inf)")
+        return names, np.array([self._index[a] for a in names], dtype=np.intp), obs
