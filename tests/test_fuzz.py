@@ -30,7 +30,7 @@ import formation_envs  # noqa: E402
 from formation_envs import Angle, Bearing, Displacement, Distance, Formation  # noqa: E402
 from formation_envs.conditions import BENCHMARK_CONDITIONS, CONDITION_FIELDS  # noqa: E402
 from formation_envs.config import make_config  # noqa: E402
-from formation_envs.errors import ActionError, FormationError  # noqa: E402
+from formation_envs.errors import ActionError, ConfigError, FormationError  # noqa: E402
 from formation_envs.gym_env import FormationGymEnv  # noqa: E402
 from formation_envs.vector import FormationVectorEnv, SharedPolicyVecEnv  # noqa: E402
 
@@ -538,3 +538,38 @@ def test_a_bad_parallel_action_names_its_agent(data, agent, bad):
     )
     with pytest.raises(ActionError, match=f"agent_{agent}"):
         env.step(action)
+
+
+# ============================================================================================
+# Seeds (issue 27, item 9): integers in [0, 2**32) everywhere, else a ConfigError naming seed
+# ============================================================================================
+
+#: Seeds a user might pass: valid ones (edges, numpy types) among everything else.
+seeds = st.one_of(
+    st.integers(-(2**33), 2**33),
+    st.sampled_from([0, 2**32 - 1, 2**32, -1, 10**30]),
+    st.integers(0, 2**32 - 1).map(np.uint32),
+    st.integers(-(2**40), 2**40).map(np.int64),
+    wild,
+)
+
+
+def valid_seed(seed: Any) -> bool:
+    """The documented rule (formation_envs.seeding), restated independently."""
+    return (
+        isinstance(seed, int | np.integer) and not isinstance(seed, bool) and 0 <= int(seed) < 2**32
+    )
+
+
+@given(seed=seeds, form=st.sampled_from(FORMS))
+def test_a_seed_works_or_raises_a_config_error_naming_it(seed, form):
+    env = ready_env(form, None)
+    try:
+        obs, infos = reset(form, env, seed)
+    except Exception as exc:  # noqa: BLE001
+        check_error(exc, ("seed",))
+        assert isinstance(exc, ConfigError) and not valid_seed(seed), exc
+        return
+    assert valid_seed(seed) or seed is None, f"seed {seed!r} was accepted"
+    event("worked")
+    assert_finite(obs, "reset observation")
