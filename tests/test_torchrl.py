@@ -288,7 +288,7 @@ def test_seed_then_reset_is_reproducible():
         ({"num_envs": 0}, "num_envs must be a positive integer"),
         ({"num_envs": True}, "num_envs must be a positive integer"),
         ({"num_envs": 2, "render_mode": "human"}, "does not render"),
-        ({"num_envs": 2, "seed": -1}, "seed must be a non-negative integer"),
+        ({"num_envs": 2, "seed": -1}, "seed must be an integer in \\[0, 2\\*\\*32\\)"),
         ({"num_envs": 2, "dt": 0.0}, "dt must be a finite number"),
     ],
 )

@@ -39,7 +39,7 @@ def test_hyperparameters_use_the_env_episode_and_agents():
         ({"residual_scale": float("inf")}, "--residual-scale"),
         ({"mode": "pure", "residual_scale": 3.0}, "--residual-scale: pure scale 3.0 N exceeds"),
         ({"hparams": {"gamma": "abc"}}, "--hp gamma"),
-        ({"seed": -1}, "--seed must be a non-negative integer"),
+        ({"seed": -1}, "--seed must be an integer in \\[0, 2\\*\\*32\\)"),
         ({"checkpoint_every": 0}, "--checkpoint-every must be ≥ 1"),
         ({"n_envs": 1001}, "--n-envs must be ≤ 1000"),
         ({"algo": "dqn"}, "--algo must be one of"),

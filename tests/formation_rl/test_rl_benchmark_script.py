@@ -139,7 +139,7 @@ def test_benchmark_pipeline(tmp_path):
     [
         (["--timesteps", "0"], "--timesteps must be a positive integer"),
         (["--tasks", "bogus"], "unknown task 'bogus'"),
-        (["--seeds", "-1"], "--seed must be a non-negative integer"),
+        (["--seeds", "-1"], "--seed must be an integer in [0, 2**32)"),
         (["--episodes", "0"], "--episodes must be a positive integer"),
         (["--hp", "gamma=abc"], "gamma"),
     ],
