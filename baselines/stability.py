@@ -6,9 +6,10 @@ module computes the bound of docs/theory.md §7:
 
 1. Linearise the closed loop u = u^base(q, q̇) (:func:`baselines.reference.closed_loop_force`)
    at the target shape q* moving with v*: δu = K δq + C δq̇. K and C come from central finite
-   differences of the force (one batched call for all 4dN perturbations, so every constraint
+   differences of the force (one batched call for all perturbations, so every constraint
    type is covered without type-specific Jacobians; the force is affine in q̇ and a low-order
-   polynomial/rational in q, so the differences are accurate to ~1e-10).
+   polynomial/rational in q, so the differences are accurate to ~1e-10). Agents whose
+   neighbourhoods are disjoint are perturbed in the same copy (:func:`perturbation_groups`).
 2. Discretise exactly: the plant m q̈ = −D^r q̇ + u is linear and u is held over dt, so with the
    ZOH coefficients (e^{−a dt}, φ₁, φ₂) of :mod:`formation_envs.dynamics`, a = D^r/m,
 
@@ -20,14 +21,16 @@ module computes the bound of docs/theory.md §7:
    rigid) and uniform drifts along them that nothing damps (only when D^t and D^r vanish there).
    Velocity translations are damped by D^t, so they are *not* neutral and stay in. Φ leaves the
    neutral subspace N invariant, so the remaining eigenvalues are those of Qᵀ Φ Q with Q an
-   orthonormal basis of N^⊥.
+   orthonormal basis of N^⊥. Large formations (more than :data:`DENSE_MAX` of them) get the
+   largest-modulus ones from ARPACK on the sparse map x ↦ (I − N Nᵀ) Φ x instead.
 4. Search: ρ(dt) = spectral radius of Qᵀ Φ(dt) Q is not monotone in dt in general, so scan a
    log grid upwards from far below the fastest continuous-time mode, stop at the first grid
    point with ρ ≥ 1 and bisect (in log dt) between it and the previous, stable, point. The
    result is the first crossing: a larger stable window, if any, is ignored.
 
-:func:`max_stable_dt` costs a few dense eigenvalue problems of size 2dN (a second or
-few for 100 agents in the plane).
+:func:`max_stable_dt` solves a few dozen eigenvalue problems of size 2dN; :func:`spectral_radius`
+(the stability at one dt) one, which is what the controller's check of a large formation costs
+(:func:`warn_if_unstable`).
 """
 
 from __future__ import annotations
@@ -36,10 +39,12 @@ import warnings
 from functools import lru_cache
 
 import numpy as np
+import scipy.sparse
 
 from baselines.passivity import Gains
 from baselines.reference import closed_loop_force
 from formation_envs.config import _per_agent
+from formation_envs.constraints import members
 from formation_envs.dynamics import zoh_coefficients
 from formation_envs.errors import SampledDataStabilityWarning  # noqa: F401 (re-exported)
 from formation_envs.formation import _INVARIANCE, RANK_RTOL, Formation
@@ -50,9 +55,16 @@ Array = np.ndarray
 GRID_PER_DECADE = 4
 #: The scan covers [10^-a, 10^b] / (a bound on the fastest continuous-time rate).
 GRID_DECADES = (3, 4)
-#: :class:`~baselines.passivity.PassivityController` checks its env's dt only up to this many
-#: degrees of freedom dN (the bound costs dense eigenvalue problems of size 2dN).
+#: :class:`~baselines.passivity.PassivityController` checks its env's dt against the bound up to
+#: this many degrees of freedom dN (dense eigenvalue problems of size 2dN); above, it checks
+#: the spectral radius at that dt alone (:func:`warn_if_unstable`).
 CHECK_MAX_DOF = 200
+#: Above this many non-neutral directions (2dN − t) the spectral radius comes from ARPACK on
+#: the sparse sampled-data map rather than a dense eigenvalue problem (same to ~ARPACK_TOL).
+DENSE_MAX = 2 * CHECK_MAX_DOF
+#: ARPACK: eigenvalues sought (a dozen: symmetric shapes repeat them), Krylov basis size,
+#: relative tolerance and restarts of the spectral radius of large formations.
+ARPACK_K, ARPACK_NCV, ARPACK_TOL, ARPACK_MAXITER = 12, 80, 1e-8, 500
 #: Relative accuracy of the bound (the returned period is stable, within this of the crossing).
 DT_RTOL = 1e-6
 #: Relative finite-difference step of the linearisation (times the formation's length scale).
@@ -69,21 +81,52 @@ def linearise(
     """Stiffness K = ∂u/∂q and damping C = ∂u/∂q̇ of the baseline at (q*, 1 ⊗ v*), each (dN, dN).
 
     Central differences of :func:`~baselines.reference.closed_loop_force`, all columns in one
-    batched call (4dN copies of the formation).
+    batched call. u_i depends only on the agents sharing a constraint with i (its closed
+    neighbourhood 𝒩[i]), so the agents of one :func:`perturbation_groups` colour, whose
+    neighbourhoods are disjoint, are perturbed together: 4d · (colours) copies of the formation
+    instead of 4dN, and the same numbers bit for bit as one agent at a time.
     """
     n, d = formation.n_agents, formation.dim
     dof = n * d
     ref = formation.reference_positions
     scale = float(np.mean(np.linalg.norm(np.diff(ref[formation.sensing_pairs], axis=1), axis=-1)))
     h = FD_STEP * max(scale, 1e-300)
-    eye = np.eye(dof).reshape(dof, n, d) * h
-    zero = np.zeros_like(eye)
-    q = ref + np.concatenate([eye, -eye, zero, zero])
-    qdot = target_velocity + np.concatenate([zero, zero, eye, -eye])
-    u = closed_loop_force(formation, q, qdot, target_velocity, friction, gains).reshape(4, dof, dof)
-    stiffness = (u[0] - u[1]).T / (2 * h)  # column k: ∂u/∂q_k
-    damping = (u[2] - u[3]).T / (2 * h)
+    colour, near = perturbation_groups(formation)
+    k = int(colour.max(initial=-1)) + 1
+    step = np.zeros((k, d, n, d))  # copy (g, c) moves coordinate c of every agent of colour g
+    agents, coords = np.meshgrid(np.arange(n), np.arange(d), indexing="ij")
+    step[colour[agents], coords, agents, coords] = h
+    step = step.reshape(k * d, n, d)
+    zero = np.zeros_like(step)
+    q = ref + np.concatenate([step, -step, zero, zero])
+    qdot = target_velocity + np.concatenate([zero, zero, step, -step])
+    u = closed_loop_force(formation, q, qdot, target_velocity, friction, gains)
+    u = u.reshape(4, k * d, dof)
+    copy_of = (colour[:, None] * d + np.arange(d)).reshape(-1)  # column (a, c) -> its copy
+    inside = np.kron(near, np.ones((d, d), dtype=bool))  # [column, row]: row's agent ∈ 𝒩[a]
+    stiffness = np.where(inside, (u[0] - u[1])[copy_of], 0.0).T / (2 * h)  # column: ∂u/∂q_k
+    damping = np.where(inside, (u[2] - u[3])[copy_of], 0.0).T / (2 * h)
     return stiffness, damping
+
+
+def perturbation_groups(formation: Formation) -> tuple[Array, Array]:
+    """A colour per agent (N,) such that agents of one colour have disjoint closed
+    neighbourhoods 𝒩[a] = {a} ∪ {agents sharing a constraint with a} (a greedy colouring of
+    the graph's square), and the neighbourhoods as an (N, N) bool matrix ``near[a, i]``."""
+    n = formation.n_agents
+    near = np.eye(n, dtype=bool)
+    for c in formation.constraints:
+        m = list(members(c))
+        near[np.ix_(m, m)] = True
+    adjacency = scipy.sparse.csr_array(near.astype(np.float64))
+    clash = (adjacency @ adjacency).tocsr()  # nonzero where 𝒩[a] ∩ 𝒩[b] ≠ ∅
+    colour = np.full(n, -1, dtype=np.intp)
+    for a in range(n):  # once per controller; each agent's clashes are few on sparse graphs
+        used = colour[clash.indices[clash.indptr[a] : clash.indptr[a + 1]]]
+        taken = np.zeros(used.size + 1, dtype=bool)
+        taken[used[(used >= 0) & (used <= used.size)]] = True
+        colour[a] = int(np.argmin(taken))
+    return colour, near
 
 
 def _null_space(matrix: Array, tol: float) -> Array:
@@ -122,7 +165,14 @@ def neutral_subspace(
 
 
 class _Loop:
-    """Φ(dt) restricted to the complement of the neutral subspace, for repeated evaluation."""
+    """Φ(dt) restricted to the complement of the neutral subspace, for repeated evaluation.
+
+    Up to :data:`DENSE_MAX` non-neutral directions, ρ is the largest modulus among all the
+    eigenvalues of Qᵀ Φ Q (Q: an orthonormal basis of N^⊥); above, ARPACK's few
+    largest-modulus eigenvalues of the sparse map x ↦ P Φ x (P = I − N Nᵀ, which has the
+    eigenvalues of Qᵀ Φ Q and zeros on N), falling back to the dense problem if ARPACK does
+    not converge.
+    """
 
     def __init__(
         self, formation: Formation, gains: Gains, masses: Array, friction: Array, v: Array
@@ -131,10 +181,14 @@ class _Loop:
         self.masses, self.friction = masses, friction
         stiffness, damping = linearise(formation, gains, masses, friction, v)
         self.gain = np.concatenate([stiffness, damping], axis=1)  # δu = [K C] x
-        neutral = neutral_subspace(formation, stiffness, damping, friction)
-        full = np.linalg.qr(neutral, mode="complete")[0] if neutral.shape[1] else None
+        self.neutral = neutral = neutral_subspace(formation, stiffness, damping, friction)
         dof2 = 2 * stiffness.shape[0]
-        self.q = np.eye(dof2) if full is None else full[:, neutral.shape[1] :]
+        self.sparse = dof2 - neutral.shape[1] > DENSE_MAX
+        self._q: Array | None = None
+        if self.sparse:
+            self.sparse_gain = scipy.sparse.csr_array(self.gain)  # K, C: neighbours only
+        else:
+            self._q = self._basis()
         self.d = d
         # a bound on the fastest continuous-time rate (∞-norm of [[0, I], [K/m, (C − D^r)/m]]),
         # which sets where the scan starts
@@ -143,22 +197,70 @@ class _Loop:
         rows = np.abs(stiffness).sum(axis=1) + np.abs(drift).sum(axis=1)
         self.rate = float(np.max(minv * rows, initial=0.0)) or 1.0
 
-    def radius(self, dt: float) -> float:
-        """Spectral radius of Φ(dt) on the non-neutral directions."""
+    def _basis(self) -> Array:
+        """Q, an orthonormal basis (2dN, 2dN − t) of the complement of the neutral subspace."""
+        neutral, dof2 = self.neutral, self.gain.shape[1]
+        if not neutral.shape[1]:
+            return np.eye(dof2)
+        return np.linalg.qr(neutral, mode="complete")[0][:, neutral.shape[1] :]
+
+    def _coefficients(self, dt: float) -> tuple[Array, Array, Array, Array]:
+        """Per coordinate: e^{−a dt}, φ₁, φ₂/m and φ₁/m."""
         decay, phi1, phi2 = (
             np.repeat(c, self.d)
             for c in zoh_coefficients(friction=self.friction, masses=self.masses, dt=dt)
         )
         minv = 1.0 / np.repeat(self.masses, self.d)
+        return decay, phi1, phi2 * minv, phi1 * minv
+
+    def radius(self, dt: float) -> float:
+        """Spectral radius of Φ(dt) on the non-neutral directions."""
+        rho = self._sparse_radius(dt) if self.sparse else None
+        return self._dense_radius(dt) if rho is None else rho
+
+    def _dense_radius(self, dt: float) -> float:
+        decay, phi1, to_q, to_v = self._coefficients(dt)
         dof = decay.shape[0]
         phi = np.zeros((2 * dof, 2 * dof))
         phi[np.arange(dof), np.arange(dof)] = 1.0
         phi[np.arange(dof), dof + np.arange(dof)] = phi1
         phi[dof + np.arange(dof), dof + np.arange(dof)] = decay
-        phi[:dof] += (phi2 * minv)[:, None] * self.gain
-        phi[dof:] += (phi1 * minv)[:, None] * self.gain
-        reduced = self.q.T @ phi @ self.q
+        phi[:dof] += to_q[:, None] * self.gain
+        phi[dof:] += to_v[:, None] * self.gain
+        if self._q is None:
+            self._q = self._basis()
+        reduced = self._q.T @ phi @ self._q
         return float(np.max(np.abs(np.linalg.eigvals(reduced)), initial=0.0))
+
+    def _sparse_radius(self, dt: float) -> float | None:
+        """ARPACK's radius, or ``None`` if it does not converge."""
+        from scipy.sparse.linalg import ArpackNoConvergence, LinearOperator, eigs
+
+        decay, phi1, to_q, to_v = self._coefficients(dt)
+        diag = scipy.sparse.diags_array
+        hold = scipy.sparse.block_array(
+            [[diag(np.ones_like(decay)), diag(phi1)], [None, diag(decay)]]
+        )
+        phi = (
+            hold
+            + scipy.sparse.vstack([diag(to_q) @ self.sparse_gain, diag(to_v) @ self.sparse_gain])
+        ).tocsr()
+        neutral = self.neutral
+
+        def apply(x: Array) -> Array:
+            y = phi @ x
+            return y - neutral @ (neutral.T @ y)
+
+        op = LinearOperator(phi.shape, matvec=apply, dtype=float)
+        start = apply(np.random.default_rng(0).standard_normal(phi.shape[0]))  # reproducible
+        try:
+            vals = eigs(
+                op, k=ARPACK_K, which="LM", ncv=ARPACK_NCV, tol=ARPACK_TOL, v0=start,
+                maxiter=ARPACK_MAXITER, return_eigenvectors=False,
+            )  # fmt: skip
+        except ArpackNoConvergence:
+            return None
+        return float(np.max(np.abs(vals), initial=0.0))
 
 
 def _mean_sensed_length(formation: Formation, pos: Array) -> float:
@@ -257,14 +359,7 @@ def _bound(
     v: tuple[float, ...],
     factor: float,
 ) -> float:
-    if factor != 1.0:  # the same scale-free shape, ``factor`` times larger
-        formation = Formation(
-            formation.n_agents,
-            formation.dim,
-            formation.constraints,
-            reference_positions=formation.reference_positions * factor,
-        )
-    loop = _Loop(formation, gains, np.array(masses), np.array(friction), np.array(v))
+    loop = _loop(formation, gains, masses, friction, v, factor)
     low, high = GRID_DECADES
     grid = np.logspace(-low, high, (low + high) * GRID_PER_DECADE + 1) / loop.rate
     stable = None
@@ -273,6 +368,50 @@ def _bound(
             return 0.0 if stable is None else _bisect(loop, stable, float(dt))
         stable = float(dt)
     return float("inf")
+
+
+@lru_cache(maxsize=8)
+def _loop(
+    formation: Formation,
+    gains: Gains,
+    masses: tuple[float, ...],
+    friction: tuple[float, ...],
+    v: tuple[float, ...],
+    factor: float,
+) -> _Loop:
+    if factor != 1.0:  # the same scale-free shape, ``factor`` times larger
+        formation = Formation(
+            formation.n_agents,
+            formation.dim,
+            formation.constraints,
+            reference_positions=formation.reference_positions * factor,
+        )
+    return _Loop(formation, gains, np.array(masses), np.array(friction), np.array(v))
+
+
+def spectral_radius(
+    config_or_formation,
+    dt: float,
+    gains: Gains | None = None,
+    masses: Array | float | None = None,
+    friction: Array | float | None = None,
+    *,
+    target_velocity: Array | None = None,
+    size: float | None = None,
+) -> float:
+    """ρ(Φ(dt)) on the non-neutral directions: the sampled closed loop, linearised at the
+    target shape, is stable at the control period ``dt`` iff it is < 1 (arguments as
+    :func:`max_stable_dt`). One eigenvalue problem (sparse for large formations), where
+    :func:`max_stable_dt` solves a few dozen."""
+    gains = Gains() if gains is None else gains
+    if not isinstance(gains, Gains):
+        raise TypeError(f"gains must be a baselines.Gains, got {type(gains).__name__}")
+    if not (isinstance(dt, int | float | np.number) and np.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt must be a finite number > 0, got {dt!r}")
+    formation, m, fr, v, factor = _resolve(
+        config_or_formation, masses, friction, target_velocity, size
+    )
+    return _loop(formation, gains, tuple(m), tuple(fr), tuple(v), factor).radius(float(dt))
 
 
 def _bisect(loop: _Loop, stable: float, unstable: float) -> float:
@@ -293,10 +432,22 @@ def _bisect(loop: _Loop, stable: float, unstable: float) -> float:
 def warn_if_unstable(config, gains: Gains, *, stacklevel: int = 3) -> None:
     """Warn (:class:`SampledDataStabilityWarning`) when ``config.dt`` exceeds the bound.
 
-    Formations with more than :data:`CHECK_MAX_DOF` degrees of freedom are not checked here
-    (call :func:`max_stable_dt` explicitly).
+    Up to :data:`CHECK_MAX_DOF` degrees of freedom dN the check is dt > :func:`max_stable_dt`;
+    above, it is that the sampled loop is unstable at dt itself, ρ(Φ(dt)) ≥ 1
+    (:func:`spectral_radius`, one sparse eigenvalue problem instead of the bound's few dozen).
     """
     if config.n_agents * config.dim > CHECK_MAX_DOF:
+        rho = spectral_radius(config, config.dt, gains)
+        if rho >= 1.0:
+            warnings.warn(
+                f"control period dt = {config.dt:g} s is unstable for the sampled closed loop "
+                f"(spectral radius {rho:.4g} ≥ 1 at the target shape; baselines.stability): "
+                "the baseline diverges from near the target shape; use a shorter dt "
+                "(baselines.stability.max_stable_dt gives the largest stable one; larger "
+                "formations and stiffer constraints need shorter periods)",
+                SampledDataStabilityWarning,
+                stacklevel=stacklevel,
+            )
         return
     bound = max_stable_dt(config, gains)
     if config.dt > bound:

@@ -13,15 +13,21 @@ from baselines.paper import EXAMPLES, make_example_env
 from baselines.passivity import Gains, PassivityController
 from baselines.rollout import rollout
 from baselines.stability import (
+    CHECK_MAX_DOF,
+    DENSE_MAX,
     DT_RTOL,
     SampledDataStabilityWarning,
+    _Loop,
     linearise,
     max_stable_dt,
+    perturbation_groups,
+    spectral_radius,
 )
 from formation_envs import displacement_v0, distance_v0
+from formation_envs.config import make_config
 from formation_envs.constraints import Displacement, Distance
 from formation_envs.formation import Formation
-from formation_envs.shapes import ring
+from formation_envs.shapes import ring, triangulated
 
 
 def henneberg(n: int = 10, seed: int = 0) -> tuple[Formation, np.ndarray]:
@@ -217,8 +223,6 @@ def test_bad_inputs_name_the_argument():
 def test_scale_free_formations_are_linearised_at_the_start_size():
     """Bearing/angle stiffness falls as 1/size², so their bound depends on the size the env
     runs at: the config's initial positions, else the unit-size reference."""
-    from formation_envs.config import make_config
-
     cfg = make_config("angle", preset="paper")
     f = cfg.formation
     i, j = f.sensing_pairs.T
@@ -248,3 +252,101 @@ def test_complete_displacement_graph_matches_its_modal_closed_form(dim):
         b, k = gains.D_t + gains.D_f * n, float(n)
         want = min(2 * m / b, 2 * b / k)
         assert max_stable_dt(f, gains, masses=m) == pytest.approx(want, rel=3 * DT_RTOL)
+
+
+# ------------------------------------------------------------------------------ large formations
+def _one_at_a_time(f, gains, m, fr, v):
+    """K and C by perturbing one coordinate per copy (4dN copies): what linearise's grouped
+    perturbations must reproduce."""
+    from baselines.reference import closed_loop_force
+
+    dof = f.n_agents * f.dim
+    ref = f.reference_positions
+    h = 1e-5 * float(np.mean(np.linalg.norm(np.diff(ref[f.sensing_pairs], axis=1), axis=-1)))
+    eye = np.eye(dof).reshape(dof, f.n_agents, f.dim) * h
+    zero = np.zeros_like(eye)
+    q = ref + np.concatenate([eye, -eye, zero, zero])
+    qdot = v + np.concatenate([zero, zero, eye, -eye])
+    u = closed_loop_force(f, q, qdot, v, fr, gains).reshape(4, dof, dof)
+    return (u[0] - u[1]).T / (2 * h), (u[2] - u[3]).T / (2 * h)
+
+
+@pytest.mark.parametrize(
+    "formation",
+    [
+        lambda: triangulated(60, "distance"),
+        lambda: ring(9, "bearing"),
+        lambda: make_config("angle", preset="paper").formation,
+        lambda: make_config("heterogeneous", preset="paper").formation,
+    ],
+    ids=["lattice", "bearing-ring", "angle", "heterogeneous"],
+)
+def test_grouped_perturbations_give_the_one_at_a_time_linearisation(formation):
+    f = formation()
+    n = f.n_agents
+    args = (f, Gains(D_t=0.7), np.linspace(1, 2, n), np.linspace(0, 0.5, n), np.full(f.dim, 0.3))
+    colour, near = perturbation_groups(f)
+    assert colour.max() + 1 < n or n <= 4  # fewer copies than agents on any sparse graph
+    for got, want in zip(linearise(*args), _one_at_a_time(*args), strict=True):
+        np.testing.assert_array_equal(got, want)  # bit for bit
+
+
+def test_sparse_spectral_radius_equals_the_dense_one():
+    """Just above DENSE_MAX non-neutral directions: ARPACK's radius (converged, not the dense
+    fallback) is the dense one, at a stable and at an unstable period."""
+    f = triangulated(110, "distance", spacing=2.0)
+    assert 2 * f.n_agents * f.dim - 3 > DENSE_MAX
+    loop = _Loop(f, Gains(), np.ones(110), np.full(110, 0.2), np.zeros(2))
+    assert loop.sparse
+    for dt, stable in ((0.02, True), (0.2, False)):
+        sparse = loop._sparse_radius(dt)
+        assert sparse is not None and (sparse < 1.0) == stable
+        assert sparse == pytest.approx(loop._dense_radius(dt), rel=1e-7), dt
+
+
+def _distance_modal_bound(f, gains: Gains) -> float:
+    """Frictionless, unit masses, one distance law: K = −½ JᵀJ and C = −D^t I − (D^d/4) JᵀJ
+    decouple into 1-D loops (docs/theory.md §7), stiffness κ (eigenvalues of ½ JᵀJ) and damping
+    b = D^t + (D^d/2) κ, each stable iff dt < min(2b/κ, 2m/b)."""
+    jac = f.jacobian(f.reference_positions)[0]
+    kappa = np.linalg.eigvalsh(0.5 * jac.T @ jac)
+    kappa = kappa[kappa > 1e-9 * kappa.max()]  # the trivial motions are neutral
+    b = gains.D_t + 0.5 * gains.damping("distance") * kappa
+    return float(min(np.min(2 * b / kappa), np.min(2 / b), 2 / gains.D_t))
+
+
+def test_a_320_agent_distance_formation_warns_above_its_modal_bound():
+    """dN = 640 > CHECK_MAX_DOF: the controller checks ρ(Φ(dt)) on the sparse map (issue 27,
+    item 7); the bound comes from the modal closed form, independently of the code."""
+    f = triangulated(320, "distance", spacing=3.0)
+    assert f.n_agents * f.dim > CHECK_MAX_DOF
+    bound = _distance_modal_bound(f, Gains())
+    assert bound < 0.05  # the default period is unstable here
+    env = distance_v0.parallel_env(formation=f)
+    with pytest.warns(SampledDataStabilityWarning, match="dt = 0.05 s is unstable"):
+        PassivityController(env)
+    inside = distance_v0.parallel_env(formation=f, dt=0.98 * bound)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", SampledDataStabilityWarning)
+        PassivityController(inside)
+    assert spectral_radius(f, 0.98 * bound) < 1.0 <= spectral_radius(f, 1.02 * bound)
+
+
+@pytest.mark.slow
+def test_the_warning_of_a_large_formation_means_divergence():
+    """The warned 320-agent formation near its target: the baseline leaves it at dt = 0.05 s
+    (collision or blow-up, the episode ends) and settles at a period inside the bound."""
+    f = triangulated(320, "distance", spacing=3.0)
+    start = f.reference_positions + 0.02 * np.random.default_rng(0).normal(size=(320, 2))
+    ends = {}
+    for dt in (0.05, 0.5 * _distance_modal_bound(f, Gains())):
+        env = distance_v0.parallel_env(
+            formation=f, initial_positions=start, dt=dt, max_steps=150, max_force=1e12
+        )
+        with warnings.catch_warnings(), np.errstate(all="ignore"):
+            warnings.simplefilter("ignore", SampledDataStabilityWarning)
+            (trace,) = rollout(env, PassivityController(env, saturate=True), [0])
+        ends[dt] = trace.series("formation_error")
+    unstable, stable = ends.values()
+    assert len(unstable) < 151 or not np.isfinite(unstable[-1]) or unstable[-1] > 1e3 * unstable[0]
+    assert len(stable) == 151 and stable[-1] < stable[0]
