@@ -33,6 +33,7 @@ import numpy as np
 
 from formation_envs.config import EnvConfig
 from formation_envs.errors import EnvCheckWarning  # noqa: F401 (re-exported)
+from formation_envs.seeding import check_seed, copy_seed
 
 Array = np.ndarray
 EnvFactory = Callable[[], Any]
@@ -162,11 +163,10 @@ def _config_of(env: Any, what: str) -> EnvConfig:
 def _subject(env_or_factory: Any, seeds: Any, steps: Any) -> _Subject:
     if isinstance(seeds, int | np.integer):
         seeds = (seeds,)
-    seeds = tuple(seeds)
-    if not seeds or not all(
-        isinstance(s, int | np.integer) and not isinstance(s, bool) and s >= 0 for s in seeds
-    ):
-        raise ValueError(f"seeds must be one or more non-negative integers, got {seeds!r}")
+    seeds = tuple(seeds) if isinstance(seeds, Iterable) and not isinstance(seeds, str) else ()
+    if not seeds:
+        raise ValueError("seeds must be one or more seeds (integers in [0, 2**32))")
+    seeds = tuple(check_seed(s, f"seeds[{k}]", optional=False) for k, s in enumerate(seeds))
     if isinstance(steps, bool) or not isinstance(steps, int | np.integer) or steps < 1:
         raise ValueError(f"steps must be a positive integer, got {steps!r}")
     if hasattr(env_or_factory, "possible_agents"):  # an env instance: copies of it, pristine
@@ -184,7 +184,7 @@ def _subject(env_or_factory: Any, seeds: Any, steps: Any) -> _Subject:
             "env_or_factory must be a PettingZoo ParallelEnv or a callable () -> ParallelEnv, "
             f"got {type(env_or_factory).__name__}"
         )
-    return _Subject(factory, config, tuple(int(s) for s in seeds), int(steps))
+    return _Subject(factory, config, seeds, int(steps))
 
 
 def _random_actions(env: Any, rng: np.random.Generator, scale: float = 0.2) -> dict[str, Array]:
@@ -329,7 +329,7 @@ def check_vector_matches_single(s: _Subject) -> None:
         singles = [s.factory() for _ in range(b)]
         agents = list(singles[0].possible_agents)
         n, d, size = len(agents), s.config.dim, venv.layout.size
-        single_obs = [e.reset(seed=seed + c)[0] for c, e in enumerate(singles)]
+        single_obs = [e.reset(seed=copy_seed(seed, c))[0] for c, e in enumerate(singles)]
         obs = venv.reset() if name == "SharedPolicyVecEnv" else venv.reset(seed=seed)[0]
         rng = np.random.default_rng(seed)
         for t in range(s.steps + 1):

@@ -261,6 +261,9 @@ def test_skip_marks_checks_skipped():
     [
         ({"seeds": []}, "seeds"),
         ({"seeds": [-1]}, "seeds"),
+        ({"seeds": [0, 2**32]}, r"seeds\[1\] must be an integer in \[0, 2\*\*32\)"),
+        ({"seeds": [1.5]}, "seeds"),
+        ({"seeds": 1.5}, "seeds"),
         ({"steps": 0}, "steps"),
         ({"steps": 2.5}, "steps"),
         ({"skip": {"no_such_check"}}, "skip.*no_such_check"),
