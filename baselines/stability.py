@@ -186,7 +186,7 @@ class _Loop:
         self.sparse = dof2 - neutral.shape[1] > DENSE_MAX
         self._q: Array | None = None
         if self.sparse:
-            self.sparse_gain = scipy.sparse.csr_array(self.gain)  # K, C: neighbours only
+            self.gain = scipy.sparse.csr_array(self.gain)  # K, C: neighbours only; kept sparse
         else:
             self._q = self._basis()
         self.d = d
@@ -199,7 +199,7 @@ class _Loop:
 
     def _basis(self) -> Array:
         """Q, an orthonormal basis (2dN, 2dN − t) of the complement of the neutral subspace."""
-        neutral, dof2 = self.neutral, self.gain.shape[1]
+        neutral, dof2 = self.neutral, self.neutral.shape[0]
         if not neutral.shape[1]:
             return np.eye(dof2)
         return np.linalg.qr(neutral, mode="complete")[0][:, neutral.shape[1] :]
@@ -225,8 +225,9 @@ class _Loop:
         phi[np.arange(dof), np.arange(dof)] = 1.0
         phi[np.arange(dof), dof + np.arange(dof)] = phi1
         phi[dof + np.arange(dof), dof + np.arange(dof)] = decay
-        phi[:dof] += to_q[:, None] * self.gain
-        phi[dof:] += to_v[:, None] * self.gain
+        gain = self.gain.toarray() if self.sparse else self.gain  # sparse: ARPACK's fallback
+        phi[:dof] += to_q[:, None] * gain
+        phi[dof:] += to_v[:, None] * gain
         if self._q is None:
             self._q = self._basis()
         reduced = self._q.T @ phi @ self._q
@@ -241,10 +242,7 @@ class _Loop:
         hold = scipy.sparse.block_array(
             [[diag(np.ones_like(decay)), diag(phi1)], [None, diag(decay)]]
         )
-        phi = (
-            hold
-            + scipy.sparse.vstack([diag(to_q) @ self.sparse_gain, diag(to_v) @ self.sparse_gain])
-        ).tocsr()
+        phi = (hold + scipy.sparse.vstack([diag(to_q) @ self.gain, diag(to_v) @ self.gain])).tocsr()
         neutral = self.neutral
 
         def apply(x: Array) -> Array:
@@ -406,7 +404,9 @@ def spectral_radius(
     gains = Gains() if gains is None else gains
     if not isinstance(gains, Gains):
         raise TypeError(f"gains must be a baselines.Gains, got {type(gains).__name__}")
-    if not (isinstance(dt, int | float | np.number) and np.isfinite(dt) and dt > 0):
+    if isinstance(dt, bool) or not (
+        isinstance(dt, int | float | np.number) and np.isfinite(dt) and dt > 0
+    ):
         raise ValueError(f"dt must be a finite number > 0, got {dt!r}")
     formation, m, fr, v, factor = _resolve(
         config_or_formation, masses, friction, target_velocity, size

@@ -350,3 +350,9 @@ def test_the_warning_of_a_large_formation_means_divergence():
     unstable, stable = ends.values()
     assert len(unstable) < 151 or not np.isfinite(unstable[-1]) or unstable[-1] > 1e3 * unstable[0]
     assert len(stable) == 151 and stable[-1] < stable[0]
+
+
+@pytest.mark.parametrize("dt", [0.0, -0.1, np.nan, np.inf, True, "0.05", None])
+def test_spectral_radius_rejects_a_bad_period(dt):
+    with pytest.raises(ValueError, match="dt must be a finite number > 0"):
+        spectral_radius(ring(5), dt)
