@@ -44,8 +44,9 @@ class TorchRLFormationEnv(EnvBase):
     ``env.layout``, as for the other env forms, docs/theory.md §1-§3 for the symbols):
 
     * ``("agents", "observation")`` ``(B, N, S)`` float32: each agent's local observation.
-    * ``("agents", "action")`` ``(B, N, d)`` float32 in [−max_force, max_force]: the force u_i
-      (an action outside the bounds, NaN or inf raises ``ValueError``; nothing is clipped).
+    * ``("agents", "action")`` ``(B, N, d)`` float32 in [−max_force, max_force]: the force u_i;
+      with ``normalize_actions=True`` in [−1, 1], the force being u_i = a_i · max_force (an
+      action outside the bounds, NaN or inf raises ``ValueError``; nothing is clipped).
     * ``("agents", "reward")`` ``(B, N, 1)`` float32: the copy's shared reward
       r = −dt · (H^cl + effort_weight · Σ_i |u_i|²), repeated for each agent.
     * ``"done"``, ``"terminated"``, ``"truncated"`` ``(B, 1)`` bool, and the same under
@@ -62,6 +63,9 @@ class TorchRLFormationEnv(EnvBase):
 
     Episodes end per copy; TorchRL resets the finished copies (``rollout``, collectors) through
     a ``"_reset"`` mask of shape ``(B, 1)`` (``("agents", "_reset")`` is accepted too).
+
+    Pictures: :meth:`render` returns an RGB frame of one copy (VMAS's signature), which
+    BenchMARL's and TorchRL's video loggers record (needs the ``render`` extra).
 
     Seeding: ``set_seed(seed)`` (or ``seed=``) restarts copy k's stream from ``seed + k``, so
     copy k equals ``<task>_v0.parallel_env(...)`` reset with ``seed + k`` and given the same
@@ -84,7 +88,10 @@ class TorchRLFormationEnv(EnvBase):
         **env_kwargs: Any,
     ) -> None:
         if env_kwargs.get("render_mode") is not None:
-            raise ValueError("TorchRLFormationEnv does not render; drop render_mode")
+            raise ValueError(
+                "TorchRLFormationEnv takes no render_mode: call env.render(mode='rgb_array', "
+                "env_index=k) for a frame of copy k"
+            )
         env_kwargs.pop("render_mode", None)
         b = _check_num_copies(num_envs, "num_envs")
         self.task = task
@@ -96,6 +103,7 @@ class TorchRLFormationEnv(EnvBase):
         #: TorchRL's group map: one group holding every agent.
         self.group_map = {GROUP: list(self.agent_names)}
         super().__init__(device=device, batch_size=torch.Size((b,)))
+        self._renderer = None
         self.engine.reset()  # a valid state before the first reset (and the info keys)
         self._info_keys = tuple(self.engine.infos())
         self._make_specs()
@@ -136,8 +144,8 @@ class TorchRLFormationEnv(EnvBase):
             },
             shape=(b,),
         )
-        mf = cfg.max_force
-        action = Bounded(-mf, mf, (b, n, d), dtype=torch.float32, device=dev)
+        bound = cfg.action_bound  # 1 with normalize_actions, else max_force
+        action = Bounded(-bound, bound, (b, n, d), dtype=torch.float32, device=dev)
         self.full_action_spec = Composite(
             {GROUP: Composite(action=action, shape=agents_shape)}, shape=(b,)
         )
@@ -168,6 +176,30 @@ class TorchRLFormationEnv(EnvBase):
     def velocities(self) -> Array:
         """True velocities q̇ of every copy, ``(B, N, d)`` numpy (ground truth)."""
         return self.engine.sim.qdot.copy()
+
+    # ------------------------------------------------------------------ pictures
+    def render(self, mode: str = "rgb_array", env_index: int = 0) -> Array:
+        """An RGB frame ``(H, W, 3)`` uint8 of copy ``env_index``: agents, constraint edges
+        coloured by their error, the target shape (as the other forms' ``rgb_array``)."""
+        if mode != "rgb_array":
+            raise ValueError(f"TorchRLFormationEnv renders mode='rgb_array' only, got {mode!r}")
+        if isinstance(env_index, bool) or not isinstance(env_index, int | np.integer):
+            raise TypeError(f"env_index must be an int, got {env_index!r}")
+        if not 0 <= env_index < self.num_envs:
+            raise ValueError(f"env_index must be in [0, {self.num_envs}), got {env_index}")
+        if self._renderer is None:
+            from formation_envs.render import FormationRenderer
+
+            self._renderer = FormationRenderer(self.config.formation, "rgb_array")
+        eng, k = self.engine, int(env_index)
+        t = int(eng.steps[k]) * self.config.dt
+        return self._renderer.draw(eng.sim.q[k], self.config.target_velocity, t)
+
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        super().close(raise_if_closed=raise_if_closed)
 
     # ------------------------------------------------------------------ EnvBase API
     def _set_seed(self, seed: int | None) -> None:

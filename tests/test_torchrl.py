@@ -81,6 +81,56 @@ def test_specs_follow_torchrl_multi_agent_layout():
     assert env.full_done_spec["truncated"].shape == (5, 1)
 
 
+def test_normalized_actions_pass_check_env_specs(task_name):
+    """``normalize_actions=True``: the spec's bound is 1 and a full-scale action is accepted."""
+    env = TorchRLFormationEnv(task_name, 2, max_steps=4, normalize_actions=True)
+    spec = env.full_action_spec[GROUP, "action"]
+    assert torch.all(spec.space.low == -1.0) and torch.all(spec.space.high == 1.0)
+    check_env_specs(env, seed=0, break_when_any_done="both")
+    td = env.reset()
+    td[GROUP, "action"] = torch.ones(spec.shape)
+    effort = env.step(td)["next", "info", "control_effort"]  # Σ_i |u_i|², u = a · max_force
+    n, d = env.n_agents, env.config.dim
+    torch.testing.assert_close(effort, torch.full((2, 1), n * d * 10.0**2, dtype=torch.float64))
+    td[GROUP, "action"] = torch.full(spec.shape, 1.5)
+    with pytest.raises(ValueError, match="exceeds the action space bound"):
+        env.step(td)
+
+
+def test_normalized_actions_scale_to_the_single_env_forces():
+    """Copy k with a ∈ [−1, 1] equals the single env driven by the same a (u = a · max_force)."""
+    kwargs = {"max_steps": 5, "normalize_actions": True, "max_force": 4.0}
+    env = TorchRLFormationEnv("distance", 2, seed=7, **kwargs)
+    torch.manual_seed(3)
+    td = env.rollout(4, break_when_any_done=False)
+    actions = td[GROUP, "action"].numpy().astype(float)
+    assert np.abs(actions).max() <= 1.0
+    for k in range(2):
+        ref = replay("distance", 7 + k, actions[k], **kwargs)
+        for t, r in enumerate(ref):
+            np.testing.assert_array_equal(
+                td[k, t]["next", GROUP, "observation"].numpy(), r["next_obs"]
+            )
+            effort = float(td[k, t]["next", "info", "control_effort"])
+            assert effort == r["info"]["control_effort"]
+            np.testing.assert_allclose(effort, ((4.0 * actions[k, t]) ** 2).sum(), rtol=1e-12)
+
+
+def test_render_rgb_array_frames_one_copy():
+    pytest.importorskip("matplotlib")
+    env = TorchRLFormationEnv("bearing", 3, seed=0, max_steps=5)
+    env.rollout(2)
+    frame = env.render(mode="rgb_array", env_index=2)
+    assert frame.dtype == np.uint8 and frame.ndim == 3 and frame.shape[2] == 3
+    assert frame.std() > 0  # something is drawn
+    assert not np.array_equal(frame, env.render(mode="rgb_array", env_index=0))
+    with pytest.raises(ValueError, match="env_index must be in"):
+        env.render(env_index=3)
+    with pytest.raises(ValueError, match="rgb_array' only"):
+        env.render(mode="human")
+    env.close()
+
+
 def replay(task: str, seed: int, actions: np.ndarray, **kwargs) -> list[dict]:
     """The single env driven by ``actions`` (T, N, d), reset with ``seed`` and again (no seed)
     after each episode end, as a collector resets a finished copy; one record per step."""
@@ -287,7 +337,7 @@ def test_seed_then_reset_is_reproducible():
     [
         ({"num_envs": 0}, "num_envs must be a positive integer"),
         ({"num_envs": True}, "num_envs must be a positive integer"),
-        ({"num_envs": 2, "render_mode": "human"}, "does not render"),
+        ({"num_envs": 2, "render_mode": "human"}, "takes no render_mode"),
         ({"num_envs": 2, "seed": -1}, "seed must be a non-negative integer"),
         ({"num_envs": 2, "dt": 0.0}, "dt must be a finite number"),
     ],
