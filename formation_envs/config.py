@@ -228,6 +228,8 @@ def _default_max_steps(horizon: float, dt: float) -> int:
 _BASE_KEYWORDS = (
     "preset",
     "formation",
+    "n_agents",
+    "dim",
     "initial_positions",
     "target_velocity",
     "masses",
@@ -250,6 +252,8 @@ def make_config(
     *,
     preset: str | None = None,
     formation: Formation | None = None,
+    n_agents: int | None = None,
+    dim: int | None = None,
     initial_positions=None,
     target_velocity=None,
     masses=None,
@@ -269,6 +273,8 @@ def make_config(
     """Resolve the env's keyword arguments into a validated :class:`EnvConfig`.
 
     ``max_cycles`` is PettingZoo's name of ``max_steps`` (give one, or both equal).
+    ``n_agents`` (and ``dim``, default 2) build the task's rigid N-agent formation
+    (:meth:`~formation_envs.tasks.Task.sized_formation`), started at random.
     """
     unknown = sorted(set(condition_options) - set(CONDITION_FIELDS))
     if unknown:
@@ -291,6 +297,17 @@ def make_config(
     if preset is not None and formation is not None:
         raise ConfigError("give either preset= or formation=, not both")
     example = task.presets[preset or task.default_preset]
+    if n_agents is not None or dim is not None:
+        if preset is not None or formation is not None:
+            raise ConfigError(
+                "n_agents=/dim= build the task's own formation: give them or preset=/formation=, "
+                "not both"
+            )
+        with _as_config_error("n_agents/dim"):
+            formation = task.sized_formation(
+                example.formation.n_agents if n_agents is None else n_agents,
+                2 if dim is None else dim,
+            )
     if formation is None:
         formation = example.formation
     elif not isinstance(formation, Formation):

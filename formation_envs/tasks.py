@@ -6,12 +6,14 @@ Agent numbers here are 0-based: the paper's agent k is index k − 1.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 
 from formation_envs.constraints import KINDS, Angle, Bearing, Displacement, Distance, SignedArea
 from formation_envs.errors import unknown_name
 from formation_envs.formation import Formation
+from formation_envs.shapes import lattice_formation
 
 Array = np.ndarray
 
@@ -37,12 +39,32 @@ class PaperExample:
 
 @dataclass(frozen=True)
 class Task:
-    """A formation task: which constraint types it accepts and its paper presets."""
+    """A formation task: which constraint types it accepts, its paper presets and the layout
+    of its ``n_agents`` formations (a :data:`~formation_envs.shapes.LATTICE_KINDS` name)."""
 
     name: str
     kinds: frozenset[str]
     presets: dict[str, PaperExample] = field(repr=False)
+    lattice_kind: str = ""
     default_preset: str = "paper"
+
+    @property
+    def dims(self) -> tuple[int, ...]:
+        """The dimensions d its ``n_agents`` formations exist in (angles: the plane only)."""
+        return (2,) if self.lattice_kind == "angle" else (2, 3)
+
+    def sized_formation(self, n_agents: int, dim: int = 2) -> Formation:
+        """The task's rigid formation of ``n_agents`` agents in R^dim: a compact lattice patch
+        (:func:`formation_envs.shapes.lattice_formation`); raises ``ValueError`` for N < 3
+        or a dimension the task's constraints do not have."""
+        if dim not in self.dims:
+            raise ValueError(
+                f"the {self.name} task's n_agents formations exist in dim {self.dims}, got "
+                f"dim={dim!r}"
+            )
+        if isinstance(n_agents, bool) or not isinstance(n_agents, int | np.integer):
+            raise ValueError(f"n_agents must be an integer ≥ 3, got {n_agents!r}")
+        return _sized_formation(self.lattice_kind, int(n_agents), int(dim))
 
     def check_formation(self, formation: Formation) -> None:
         """Raise ``ValueError`` if ``formation`` uses a constraint type this task does not take."""
@@ -148,6 +170,11 @@ def _heterogeneous_diamond() -> Formation:
     )
 
 
+@lru_cache(maxsize=64)
+def _sized_formation(kind: str, n_agents: int, dim: int) -> Formation:
+    return lattice_formation(n_agents, dim, kind)
+
+
 def _example(name, formation, q0, v, horizon, description) -> PaperExample:
     return PaperExample(
         name=name,
@@ -166,7 +193,8 @@ def _build_tasks() -> dict[str, Task]:
         "displacement": Task(
             "displacement",
             frozenset({"displacement"}),
-            {
+            lattice_kind="displacement",
+            presets={
                 "paper": _example(
                     "paper",
                     _displacement_ring(),
@@ -188,7 +216,8 @@ def _build_tasks() -> dict[str, Task]:
         "distance": Task(
             "distance",
             frozenset({"distance", "signed_area"}),
-            {
+            lattice_kind="distance",
+            presets={
                 "paper": _example("paper", _distance_b3(), _DIAMOND_START, one, 20.0, "Example 2"),
                 "paper_area": _example(
                     "paper_area",
@@ -203,12 +232,16 @@ def _build_tasks() -> dict[str, Task]:
         "bearing": Task(
             "bearing",
             frozenset({"bearing"}),
-            {"paper": _example("paper", _bearing_b3(), _DIAMOND_START, one, 20.0, "Example 3")},
+            lattice_kind="bearing",
+            presets={
+                "paper": _example("paper", _bearing_b3(), _DIAMOND_START, one, 20.0, "Example 3")
+            },
         ),
         "angle": Task(
             "angle",
             frozenset({"angle"}),
-            {
+            lattice_kind="angle",
+            presets={
                 "paper": _example(
                     "paper",
                     _angle_two_triangles(),
@@ -222,7 +255,8 @@ def _build_tasks() -> dict[str, Task]:
         "heterogeneous": Task(
             "heterogeneous",
             frozenset(KINDS),  # every registered type
-            {
+            lattice_kind="mixed",
+            presets={
                 "paper": _example(
                     "paper",
                     _heterogeneous_diamond(),
