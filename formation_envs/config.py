@@ -194,7 +194,7 @@ def check_positions(positions, n: int, d: int, collision_radius: float, name: st
     return pos
 
 
-def _check_max_steps(max_steps: Any) -> int:
+def _check_max_steps(max_steps: Any, name: str = "max_steps") -> int:
     ok = isinstance(max_steps, int | np.integer | float | np.floating) and not isinstance(
         max_steps, bool
     )
@@ -203,7 +203,7 @@ def _check_max_steps(max_steps: Any) -> int:
         ok = math.isfinite(x) and x == int(x) and 1 <= x <= MAX_EPISODE_STEPS
     if not ok:
         raise ConfigError(
-            f"max_steps must be a positive integer ≤ {MAX_EPISODE_STEPS}, got {max_steps!r}"
+            f"{name} must be a positive integer ≤ {MAX_EPISODE_STEPS}, got {max_steps!r}"
         )
     return int(max_steps)
 
@@ -334,13 +334,14 @@ def make_config(
         )
     start_noise = _number("start_noise", start_noise)
     effort_weight = _number("effort_weight", effort_weight)
+    steps_name = "max_steps"
     if max_cycles is not None:
         if max_steps is not None and max_cycles != max_steps:
             raise ConfigError(
                 f"max_cycles={max_cycles!r} and max_steps={max_steps!r} differ: max_cycles is "
                 "PettingZoo's name of max_steps; give one of them"
             )
-        max_steps = max_cycles
+        max_steps, steps_name = max_cycles, "max_cycles"
     if not isinstance(normalize_actions, bool | np.bool_):
         raise ArgumentTypeError(
             f"normalize_actions must be True or False, got {normalize_actions!r}"
@@ -349,7 +350,7 @@ def make_config(
     _check_magnitude("effort_weight", effort_weight)
     if max_steps is None:
         max_steps = _default_max_steps(example.horizon, dt)
-    max_steps = _check_max_steps(max_steps)
+    max_steps = _check_max_steps(max_steps, steps_name)
 
     v = example.target_velocity if target_velocity is None else target_velocity
     v = _float_array("target_velocity", v)

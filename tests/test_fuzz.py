@@ -258,6 +258,8 @@ def keyword_value(name: str, task: str, n: int, d: int, ref: np.ndarray):
                 [ex.formation for t in formation_envs.TASKS.values() for ex in t.presets.values()]
             ),
         ),
+        "n_agents": st.one_of(st.none(), st.integers(-1, 9), st.sampled_from([4.0, "6", True])),
+        "dim": st.one_of(st.none(), st.integers(0, 4), st.sampled_from([2.0, "3"])),
         "initial_positions": st.one_of(
             st.none(), near, near.map(lambda q: q * 1e100), scaled((n, d)), vectors((n + 1, d))
         ),
