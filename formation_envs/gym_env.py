@@ -7,10 +7,8 @@ Observation: the agents' local observations stacked in agent order and flattened
 ``(N · obs_size,)``. Action: the agents' forces stacked and flattened, ``(N · d,)``, same bounds
 (``[−1, 1]`` with ``normalize_actions=True``).
 
-``gym.make`` applies gymnasium's ``TimeLimit`` at ``gym.spec(id).max_episode_steps``, the
-default horizon (``max_steps`` of the default configuration). When you change the horizon
-(``max_steps``/``max_cycles`` or ``dt``), pass ``max_episode_steps=`` with the same number (or
-``-1``): the env truncates at its own ``max_steps`` regardless.
+``gym.make`` wraps it in gymnasium's ``TimeLimit`` at the env's own ``max_steps``
+(:mod:`formation_envs.registration`), so ``gym.make(id, max_steps=1000)`` has 1000-step episodes.
 Reward, termination, truncation (at ``max_steps``, handled by the env itself) and info keys are
 those of the PettingZoo form, and so are the action rules: a NaN, inf, out-of-bounds or non-real
 (complex, string, ``None``) entry raises ``ActionError`` naming its agent; ``step()`` before
@@ -25,8 +23,6 @@ the info also holds ``applied_force`` (N, d) and ``alive`` (N,).
 
 from __future__ import annotations
 
-import warnings
-from functools import cache
 from typing import Any
 
 import gymnasium as gym
@@ -103,32 +99,3 @@ class FormationGymEnv(SingleEngineView, RenderMixin, gym.Env):
             out["applied_force"] = self.engine.applied_force[0].copy()
             out["alive"] = self.engine.alive[0].copy()
         return out
-
-
-@cache
-def registered_horizon(task: str) -> int:
-    """``max_episode_steps`` of the task's gymnasium id: the default configuration's
-    ``max_steps`` (the paper example's horizon / dt)."""
-    return make_config(task).max_steps
-
-
-def make_registered(task: str, **kwargs: Any) -> FormationGymEnv:
-    """The registered entry point of ``formation_envs/<Task>-v0``: a :class:`FormationGymEnv`,
-    with a warning when its ``max_steps`` is longer than the registered ``max_episode_steps``
-    (gymnasium's ``TimeLimit`` would then end episodes early unless ``gym.make`` was given
-    ``max_episode_steps=`` as well; an env cannot see its wrappers, so the warning cannot tell)."""
-    env = FormationGymEnv(task, **kwargs)
-    horizon = registered_horizon(task)
-    if env.config.max_steps > horizon:
-        warnings.warn(
-            f"gym.make wraps this env in gymnasium's TimeLimit at the registered "
-            f"max_episode_steps={horizon} unless given max_episode_steps=: its max_steps="
-            f"{env.config.max_steps} is longer, so pass max_episode_steps="
-            f"{env.config.max_steps} to gym.make as well (or -1)",
-            stacklevel=2,
-        )
-    return env
-
-
-#: gym.make reads the entry point's render modes (its render-mode checks and wrappers).
-make_registered.metadata = FormationGymEnv.metadata  # type: ignore[attr-defined]

@@ -88,24 +88,42 @@ def test_module_importable_by_name(task_name):
     assert mod.__name__ == f"formation_envs.{task_name}_v0"
 
 
-def test_spec_max_episode_steps_is_the_default_horizon():
-    """``gym.spec(id).max_episode_steps`` is the default episode length, and ``gym.make(id)``
-    truncates there (gymnasium's TimeLimit and the env's own limit agree)."""
+def test_gym_make_time_limit_is_the_envs_own_horizon():
+    """``gym.make(id)`` truncates at the default horizon; ``gym.make(id, max_steps=N)`` (or a
+    ``dt`` that changes the horizon) at N, with gymnasium's ``TimeLimit`` there, and no
+    warning: the entry point sets the limit (the registered spec has none)."""
+    import warnings
+
     import numpy as np
 
     from formation_envs.config import make_config
 
     for env_id, task in formation_envs.GYM_IDS.items():
-        steps = make_config(task).max_steps
-        assert gymnasium.spec(env_id).max_episode_steps == steps, env_id
-    env = gymnasium.make("formation_envs/Distance-v0")
-    env.reset(seed=0)
-    zero = np.zeros(env.action_space.shape, np.float32)
-    flags = [
-        env.step(zero)[3]
-        for _ in range(gymnasium.spec("formation_envs/Distance-v0").max_episode_steps)
-    ]
-    assert flags[-1] and not any(flags[:-1])
+        assert gymnasium.spec(env_id).max_episode_steps is None, env_id
+        made = gymnasium.make(env_id)
+        assert made.spec.max_episode_steps == make_config(task).max_steps, env_id
+    for kwargs, steps in (({}, 400), ({"max_steps": 450}, 450), ({"max_cycles": 30}, 30)):
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            env = gymnasium.make("formation_envs/Distance-v0", **kwargs)
+        assert env.spec.max_episode_steps == steps
+        env.reset(seed=0)
+        zero = np.zeros(env.action_space.shape, np.float32)
+        flags = [env.step(zero)[3] for _ in range(steps)]
+        assert flags[-1] and not any(flags[:-1]), kwargs
+    assert gymnasium.make("formation_envs/Distance-v0", dt=0.01).spec.max_episode_steps == 2000
+    # gymnasium's own max_episode_steps= still adds its outer limit
+    short = gymnasium.make("formation_envs/Distance-v0", max_episode_steps=3)
+    short.reset(seed=0)
+    zero = np.zeros(short.action_space.shape, np.float32)
+    assert [short.step(zero)[3] for _ in range(3)] == [False, False, True]
+
+
+def test_gym_make_refuses_frameskip_as_python_does():
+    import pytest
+
+    with pytest.raises(TypeError, match="unexpected keyword argument 'frameskip'.*dt"):
+        gymnasium.make("formation_envs/Distance-v0", frameskip=2)
 
 
 def test_module_prefixed_id_registers_in_a_fresh_process():
@@ -130,22 +148,3 @@ def test_module_prefixed_id_registers_in_a_fresh_process():
         env={**os.environ, "PYTHONPATH": str(root)},
     )
     assert out.stdout.strip() == "formation_envs/Distance-v0"
-
-
-def test_a_longer_horizon_through_gym_make_warns_about_the_time_limit():
-    import warnings
-
-    import numpy as np
-    import pytest
-
-    with pytest.warns(UserWarning, match="max_episode_steps=2000"):
-        gymnasium.make("formation_envs/Distance-v0", dt=0.01)
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        gymnasium.make("formation_envs/Distance-v0", max_steps=50)  # shorter: no warning
-    with pytest.warns(UserWarning, match="max_episode_steps=450"):
-        env = gymnasium.make("formation_envs/Distance-v0", max_steps=450, max_episode_steps=450)
-    env.reset(seed=0)
-    zero = np.zeros(env.action_space.shape, np.float32)
-    flags = [env.step(zero)[3] for _ in range(450)]  # the advice works: 450-step episodes
-    assert flags[-1] and not any(flags[:-1])

@@ -431,7 +431,9 @@ def test_gymnasium_vector_observation_wrappers(wrap):
 def test_make_vec_passes_next_step_and_max_episode_steps():
     import gymnasium as gym
 
-    spec_steps = gym.spec("formation_envs/Distance-v0").max_episode_steps
+    from formation_envs.config import make_config
+
+    spec_steps = make_config("distance").max_steps  # the registered spec has no limit
     venv = gym.make_vec(
         "formation_envs/Distance-v0",
         num_envs=2,
