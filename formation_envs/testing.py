@@ -136,6 +136,7 @@ def config_kwargs(config: EnvConfig) -> dict[str, Any]:
         "start_noise": config.start_noise,
         "effort_weight": config.effort_weight,
         "conditions": config.conditions,
+        "normalize_actions": config.normalize_actions,
     }
     if config.preset is not None:
         kw["preset"] = config.preset
@@ -343,7 +344,7 @@ def check_vector_matches_single(s: _Subject) -> None:
                     )
             if t == s.steps:
                 break
-            force = 0.2 * s.config.max_force * rng.uniform(-1, 1, size=(b, n, d))
+            force = 0.2 * s.config.action_bound * rng.uniform(-1, 1, size=(b, n, d))
             force = force.astype(np.float32)
             if name == "SharedPolicyVecEnv":
                 obs, rewards, *_ = venv.step(force.reshape(b * n, d))

@@ -148,3 +148,26 @@ def test_module_prefixed_id_registers_in_a_fresh_process():
         env={**os.environ, "PYTHONPATH": str(root)},
     )
     assert out.stdout.strip() == "formation_envs/Distance-v0"
+
+
+def test_normalized_actions_pass_every_checker_on_every_form(task_name, task_module):
+    """``normalize_actions=True``: PettingZoo's API and seed tests, gymnasium's and SB3's
+    ``check_env``, the SB3 VecEnv, and the vector copies against single envs
+    (:func:`formation_envs.testing.check_formation_env`), with ``[-1, 1]`` spaces everywhere."""
+    import gymnasium as gym
+    import numpy as np
+
+    from formation_envs.testing import check_formation_env
+    from formation_envs.vector import FormationVectorEnv, SharedPolicyVecEnv
+
+    kwargs = {"normalize_actions": True, "max_steps": 6}
+    check_formation_env(lambda: task_module.parallel_env(**kwargs), steps=8, physics=False)
+    env_id = next(i for i, t in formation_envs.GYM_IDS.items() if t == task_name)
+    spaces = [
+        task_module.parallel_env(**kwargs).action_space("agent_0"),
+        gym.make(env_id, **kwargs).action_space,
+        FormationVectorEnv(task_name, 2, **kwargs).single_action_space,
+        SharedPolicyVecEnv(task_name, 2, **kwargs).action_space,
+    ]
+    for space in spaces:
+        assert np.all(space.low == -1.0) and np.all(space.high == 1.0), space

@@ -375,3 +375,18 @@ def test_benchmark_script_prints_both_rates_and_their_ratio(capsys):
     assert all(r > 0 for r in rates.values())
     out = capsys.readouterr().out
     assert "formation-steps/s" in out and "agent-steps/s" in out and "÷ wrapper" in out
+
+
+def test_torchrl_gym_env_route_works_with_frame_skip():
+    """``GymEnv("formation_envs/<Task>-v0")``: TorchRL's own route through gymnasium, its
+    ``frameskip`` dropped by the entry point and applied by the wrapper."""
+    from torchrl.envs import GymEnv
+
+    env = GymEnv("formation_envs/Distance-v0", max_steps=5, normalize_actions=True)
+    check_env_specs(env, seed=0)
+    assert torch.all(env.full_action_spec["action"].space.high == 1.0)
+    td = env.rollout(7, break_when_any_done=False)
+    assert td["next", "truncated"].squeeze(-1).tolist() == [False] * 4 + [True, False, False]
+    skipping = GymEnv("formation_envs/Distance-v0", frame_skip=2, max_steps=6)
+    td = skipping.rollout(4, break_when_any_done=False)
+    assert td["next", "truncated"].squeeze(-1).tolist() == [False, False, True, False]
