@@ -25,7 +25,27 @@ def test_ci_runs_exactly_the_readme_test_command():
     assert _readme_commands()[1] in [line.strip() for line in ci]
 
 
-def test_torch_is_pinned_to_the_cpu_wheel():
-    pyproject = (ROOT / "pyproject.toml").read_text()
-    torch_lines = [line for line in pyproject.splitlines() if '"torch' in line]
-    assert torch_lines and all("torch==2.13.0" in line for line in torch_lines)
+def _torch_requirements() -> list:
+    """Every torch requirement of pyproject.toml's extras (``packaging`` Requirements)."""
+    import pytest
+    from packaging.requirements import Requirement
+
+    tomllib = pytest.importorskip("tomllib")  # Python ≥ 3.11
+    extras = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    reqs = [Requirement(r) for group in extras["optional-dependencies"].values() for r in group]
+    return [r for r in reqs if r.name == "torch"]
+
+
+def test_extras_take_a_torch_range_and_the_commands_pin_the_cpu_build():
+    """The extras name a torch range (so a user's own torch in it installs beside them); both
+    README commands, and so CI, install with the constraints file that pins the CPU build."""
+    reqs = _torch_requirements()
+    assert reqs, "no torch requirement in the extras"
+    for req in reqs:
+        assert "==" not in str(req.specifier), f"{req}: a range, not a pin"
+        assert req.specifier.contains("2.13.0") and req.specifier.contains("2.14.0"), req
+    pins = (ROOT / "constraints" / "cpu.txt").read_text().split("\n")
+    pins = [line.strip() for line in pins if line.strip() and not line.startswith("#")]
+    assert pins == ["torch==2.13.0"]
+    for command in _readme_commands():
+        assert "pip install -c constraints/cpu.txt -e" in command, command
