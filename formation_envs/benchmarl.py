@@ -2,9 +2,15 @@
 
 ``FormationTask.DISTANCE.get_task(config={...})`` is a BenchMARL ``TaskClass``; ``config``
 holds the task's keyword arguments (as for ``<task>_v0.parallel_env``: ``preset``,
-``max_steps``, ``conditions`` …), ``{}`` for the defaults. BenchMARL's vectorised collection
-asks :meth:`FormationTaskClass.get_env_fun` for ``num_envs`` copies, which become the
-``num_envs`` of one batched :class:`~formation_envs.torchrl.TorchRLFormationEnv`.
+``n_agents``, ``max_steps``, ``conditions``, ``normalize_actions`` …), ``{}`` for the
+defaults. ``FormationTask.DISTANCE.get_from_yaml()`` reads the shipped
+``formation_envs/conf/task/formation_envs/distance.yaml`` (±1 actions), the config BenchMARL's
+command line uses: ``python -m benchmarl.run algorithm=mappo task=formation_envs/distance``
+(found through the Hydra plugin ``hydra_plugins/formation_envs_benchmarl``).
+BenchMARL's vectorised collection asks :meth:`FormationTaskClass.get_env_fun` for
+``num_envs`` copies, which become the ``num_envs`` of one batched
+:class:`~formation_envs.torchrl.TorchRLFormationEnv`; its evaluation videos are copy 0's
+``render(mode="rgb_array")`` frames (with matplotlib installed, the ``render`` extra).
 
 Needs the optional extra: ``pip install 'formation-envs[benchmarl]'`` (BenchMARL 1.5 pins
 ``torchrl<0.12``; :class:`TorchRLFormationEnv` works with torchrl ≥ 0.11.1).
@@ -12,7 +18,9 @@ Needs the optional extra: ``pip install 'formation-envs[benchmarl]'`` (BenchMARL
 
 from __future__ import annotations
 
+import importlib.util
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 try:
@@ -53,7 +61,7 @@ class FormationTaskClass(TaskClass):
         return False
 
     def has_render(self, env: EnvBase) -> bool:
-        return False
+        return importlib.util.find_spec("matplotlib") is not None
 
     def max_steps(self, env: EnvBase) -> int:
         return env.config.max_steps
@@ -99,8 +107,28 @@ class FormationTask(Task):
         return FormationTaskClass
 
     def get_from_yaml(self, path: str | None = None) -> TaskClass:
-        """The task with its defaults (``path=None``) or with the keyword arguments in the
-        yaml file ``path`` (BenchMARL ships no config folder for external tasks)."""
-        if path is None:
-            return self.get_task(config={})
-        return super().get_from_yaml(path)
+        """The task with the keyword arguments of the yaml file ``path`` (default: the shipped
+        ``conf/task/formation_envs/<task>.yaml``, which BenchMARL's command line reads too)."""
+        from omegaconf import OmegaConf  # a BenchMARL dependency (Hydra's configs)
+
+        config = OmegaConf.load(task_yaml(self.name.lower()) if path is None else path)
+        return self.get_task(config=OmegaConf.to_container(config))
+
+
+#: The folder of the shipped task configs (Hydra's ``task`` group ``formation_envs/<task>``).
+CONFIG_DIR = Path(__file__).resolve().parent / "conf" / "task" / FormationTaskClass.env_name()
+
+
+def task_yaml(task: str) -> Path:
+    """The shipped BenchMARL config of ``task``."""
+    return CONFIG_DIR / f"{task}.yaml"
+
+
+def register_tasks() -> None:
+    """Add ``formation_envs/<task>`` to BenchMARL's ``task_config_registry``, which its Hydra
+    command line (``benchmarl.run``) looks tasks up in."""
+    from benchmarl.environments import task_config_registry
+
+    env_name = FormationTaskClass.env_name()
+    for task in FormationTask:
+        task_config_registry.setdefault(f"{env_name}/{task.name.lower()}", task)

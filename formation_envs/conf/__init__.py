@@ -1,0 +1,3 @@
+"""Hydra configs: ``task/formation_envs/<task>.yaml``, BenchMARL's task configs of the five
+tasks (found by ``python -m benchmarl.run task=formation_envs/<task>``, see
+``hydra_plugins/formation_envs_benchmarl``)."""
