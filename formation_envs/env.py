@@ -90,6 +90,8 @@ COMMON_DOC = """
 
     **Arguments.** ``preset``, ``formation`` (a custom :class:`~formation_envs.Formation` of the
     task's constraint types; it must be infinitesimally rigid unless ``allow_flexible=True``),
+    ``n_agents`` N ≥ 3 and ``dim`` (2 or 3; angles: 2) for the task's rigid N-agent lattice
+    formation instead of the paper's (:func:`formation_envs.shapes.lattice_formation`),
     ``initial_positions`` (N, d), ``target_velocity`` v* (d,), ``masses`` m_i and ``friction``
     D^r_i (a number or N numbers), ``dt`` (control period, default 0.05 s), ``max_steps``
     (default: the paper example's horizon / dt; ``max_cycles`` is PettingZoo's name for it),
