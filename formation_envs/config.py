@@ -194,7 +194,7 @@ def check_positions(positions, n: int, d: int, collision_radius: float, name: st
     return pos
 
 
-def _check_max_steps(max_steps: Any, name: str = "max_steps") -> int:
+def _check_max_steps(max_steps: Any, given_as: str = "max_steps") -> int:
     ok = isinstance(max_steps, int | np.integer | float | np.floating) and not isinstance(
         max_steps, bool
     )
@@ -203,7 +203,8 @@ def _check_max_steps(max_steps: Any, name: str = "max_steps") -> int:
         ok = math.isfinite(x) and x == int(x) and 1 <= x <= MAX_EPISODE_STEPS
     if not ok:
         raise ConfigError(
-            f"{name} must be a positive integer ≤ {MAX_EPISODE_STEPS}, got {max_steps!r}"
+            f"{'' if given_as == 'max_steps' else given_as + ': '}max_steps must be a positive "
+            f"integer ≤ {MAX_EPISODE_STEPS}, got {max_steps!r}"
         )
     return int(max_steps)
 

@@ -126,13 +126,14 @@ CONDITION_OPTIONS
     horizon at its worst per-step cost (Rewards, docs/theory.md §9); episodes that reach the horizon
     have the same rewards as before. Also within v0 (formation_envs 0.1.x): the default
     ``max_force`` went from 100 N to 10 N (the tasks' force scale, see Action Space),
-    ``normalize_actions`` and ``max_cycles`` were added. Dynamics, rewards and observations are
-    unchanged, every action inside ±10 N acts exactly as before, and ``max_force=100`` restores the
-    old space and every old number. Kept as v0 rather than v1 because the old default was unusable
-    for learning (random exploration, RLlib's action normalisation, TorchRL's TanhNormal, SAC's
-    warm-up and BenchMARL all started at returns of −1e7 to −1e8), the paper reproduction is
-    unchanged, and the change is stated where results are published: the clipped baseline's rows
-    from random starts move where its start transients exceed 10 N (docs/conditions.md).
+    ``normalize_actions``, ``max_cycles``, ``n_agents`` and ``dim`` were added. Dynamics, rewards
+    and observations are unchanged, every action inside ±10 N acts exactly as before, and
+    ``max_force=100`` restores the old space and every old number. Kept as v0 rather than v1 because
+    the old default was unusable for learning (random exploration, RLlib's action normalisation,
+    TorchRL's TanhNormal, SAC's warm-up and BenchMARL all started at returns of −1e7 to −1e8), the
+    paper reproduction is unchanged, and the change is stated where results are published: the
+    clipped baseline's rows from random starts move where its start transients exceed 10 N
+    (docs/conditions.md).
 """.replace(
     "CONDITION_BUNDLES",
     textwrap.fill(

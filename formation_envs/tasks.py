@@ -57,6 +57,8 @@ class Task:
         """The task's rigid formation of ``n_agents`` agents in R^dim: a compact lattice patch
         (:func:`formation_envs.shapes.lattice_formation`); raises ``ValueError`` for N < 3
         or a dimension the task's constraints do not have."""
+        if not self.lattice_kind:
+            raise ValueError(f"the {self.name} task has no n_agents formations (no lattice_kind)")
         if dim not in self.dims:
             raise ValueError(
                 f"the {self.name} task's n_agents formations exist in dim {self.dims}, got "
