@@ -390,3 +390,10 @@ def test_torchrl_gym_env_route_works_with_frame_skip():
     skipping = GymEnv("formation_envs/Distance-v0", frame_skip=2, max_steps=6)
     td = skipping.rollout(4, break_when_any_done=False)
     assert td["next", "truncated"].squeeze(-1).tolist() == [False, False, True, False]
+
+
+def test_n_agents_formation_passes_check_env_specs():
+    env = TorchRLFormationEnv("heterogeneous", 2, n_agents=6, dim=3, max_steps=3)
+    assert env.n_agents == 6 and env.full_action_spec[GROUP, "action"].shape == (2, 6, 3)
+    assert env.group_map == {GROUP: [f"agent_{i}" for i in range(6)]}
+    check_env_specs(env, seed=0)
