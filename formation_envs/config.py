@@ -194,7 +194,7 @@ def check_positions(positions, n: int, d: int, collision_radius: float, name: st
     return pos
 
 
-def _check_max_steps(max_steps: Any) -> int:
+def _check_max_steps(max_steps: Any, given_as: str = "max_steps") -> int:
     ok = isinstance(max_steps, int | np.integer | float | np.floating) and not isinstance(
         max_steps, bool
     )
@@ -203,7 +203,8 @@ def _check_max_steps(max_steps: Any) -> int:
         ok = math.isfinite(x) and x == int(x) and 1 <= x <= MAX_EPISODE_STEPS
     if not ok:
         raise ConfigError(
-            f"max_steps must be a positive integer ≤ {MAX_EPISODE_STEPS}, got {max_steps!r}"
+            f"{'' if given_as == 'max_steps' else given_as + ': '}max_steps must be a positive "
+            f"integer ≤ {MAX_EPISODE_STEPS}, got {max_steps!r}"
         )
     return int(max_steps)
 
@@ -228,6 +229,8 @@ def _default_max_steps(horizon: float, dt: float) -> int:
 _BASE_KEYWORDS = (
     "preset",
     "formation",
+    "n_agents",
+    "dim",
     "initial_positions",
     "target_velocity",
     "masses",
@@ -250,6 +253,8 @@ def make_config(
     *,
     preset: str | None = None,
     formation: Formation | None = None,
+    n_agents: int | None = None,
+    dim: int | None = None,
     initial_positions=None,
     target_velocity=None,
     masses=None,
@@ -269,6 +274,8 @@ def make_config(
     """Resolve the env's keyword arguments into a validated :class:`EnvConfig`.
 
     ``max_cycles`` is PettingZoo's name of ``max_steps`` (give one, or both equal).
+    ``n_agents`` (and ``dim``, default 2) build the task's rigid N-agent formation
+    (:meth:`~formation_envs.tasks.Task.sized_formation`), started at random.
     """
     unknown = sorted(set(condition_options) - set(CONDITION_FIELDS))
     if unknown:
@@ -291,6 +298,17 @@ def make_config(
     if preset is not None and formation is not None:
         raise ConfigError("give either preset= or formation=, not both")
     example = task.presets[preset or task.default_preset]
+    if n_agents is not None or dim is not None:
+        if preset is not None or formation is not None:
+            raise ConfigError(
+                "n_agents=/dim= build the task's own formation: give them or preset=/formation=, "
+                "not both"
+            )
+        with _as_config_error("n_agents/dim"):
+            formation = task.sized_formation(
+                example.formation.n_agents if n_agents is None else n_agents,
+                2 if dim is None else dim,
+            )
     if formation is None:
         formation = example.formation
     elif not isinstance(formation, Formation):
@@ -317,13 +335,14 @@ def make_config(
         )
     start_noise = _number("start_noise", start_noise)
     effort_weight = _number("effort_weight", effort_weight)
+    steps_name = "max_steps"
     if max_cycles is not None:
         if max_steps is not None and max_cycles != max_steps:
             raise ConfigError(
                 f"max_cycles={max_cycles!r} and max_steps={max_steps!r} differ: max_cycles is "
                 "PettingZoo's name of max_steps; give one of them"
             )
-        max_steps = max_cycles
+        max_steps, steps_name = max_cycles, "max_cycles"
     if not isinstance(normalize_actions, bool | np.bool_):
         raise ArgumentTypeError(
             f"normalize_actions must be True or False, got {normalize_actions!r}"
@@ -332,7 +351,7 @@ def make_config(
     _check_magnitude("effort_weight", effort_weight)
     if max_steps is None:
         max_steps = _default_max_steps(example.horizon, dt)
-    max_steps = _check_max_steps(max_steps)
+    max_steps = _check_max_steps(max_steps, steps_name)
 
     v = example.target_velocity if target_velocity is None else target_velocity
     v = _float_array("target_velocity", v)

@@ -91,6 +91,8 @@ COMMON_DOC = """
 
     **Arguments.** ``preset``, ``formation`` (a custom :class:`~formation_envs.Formation` of the
     task's constraint types; it must be infinitesimally rigid unless ``allow_flexible=True``),
+    ``n_agents`` N ≥ 3 and ``dim`` (2 or 3; angles: 2) for the task's rigid N-agent lattice
+    formation instead of the paper's (:func:`formation_envs.shapes.lattice_formation`),
     ``initial_positions`` (N, d), ``target_velocity`` v* (d,), ``masses`` m_i and ``friction``
     D^r_i (a number or N numbers), ``dt`` (control period, default 0.05 s), ``max_steps``
     (default: the paper example's horizon / dt; ``max_cycles`` is PettingZoo's name for it),
@@ -125,13 +127,14 @@ CONDITION_OPTIONS
     horizon at its worst per-step cost (Rewards, docs/theory.md §9); episodes that reach the horizon
     have the same rewards as before. Also within v0 (formation_envs 0.1.x): the default
     ``max_force`` went from 100 N to 10 N (the tasks' force scale, see Action Space),
-    ``normalize_actions`` and ``max_cycles`` were added. Dynamics, rewards and observations are
-    unchanged, every action inside ±10 N acts exactly as before, and ``max_force=100`` restores the
-    old space and every old number. Kept as v0 rather than v1 because the old default was unusable
-    for learning (random exploration, RLlib's action normalisation, TorchRL's TanhNormal, SAC's
-    warm-up and BenchMARL all started at returns of −1e7 to −1e8), the paper reproduction is
-    unchanged, and the change is stated where results are published: the clipped baseline's rows
-    from random starts move where its start transients exceed 10 N (docs/conditions.md).
+    ``normalize_actions``, ``max_cycles``, ``n_agents`` and ``dim`` were added. Dynamics, rewards
+    and observations are unchanged, every action inside ±10 N acts exactly as before, and
+    ``max_force=100`` restores the old space and every old number. Kept as v0 rather than v1 because
+    the old default was unusable for learning (random exploration, RLlib's action normalisation,
+    TorchRL's TanhNormal, SAC's warm-up and BenchMARL all started at returns of −1e7 to −1e8), the
+    paper reproduction is unchanged, and the change is stated where results are published: the
+    clipped baseline's rows from random starts move where its start transients exceed 10 N
+    (docs/conditions.md).
 """.replace(
     "CONDITION_BUNDLES",
     textwrap.fill(
