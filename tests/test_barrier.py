@@ -7,6 +7,7 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from baselines.barrier import Barrier
+from formation_envs import Distance, Formation
 
 B = Barrier(radius=0.05, range=0.5, gain=0.1, damping=1.0)
 
@@ -100,3 +101,73 @@ def test_bad_parameters_are_named(kwargs, match):
         Barrier(**kwargs)
     with pytest.raises(ValueError, match="energy"):
         B.min_distance(-1.0)
+
+
+def _closed_loop_with_barrier(formation, q0, qdot0, v, barrier, horizon, gains=None):
+    """The paper's law (global state, baselines.reference) plus every pair's barrier force,
+    unit masses, no friction, integrated by solve_ivp: positions, velocities and
+    V = H^cl + ΣΦ at the samples."""
+    from baselines.passivity import Gains
+    from baselines.reference import closed_loop_force
+
+    gains = Gains() if gains is None else gains
+    n, d = q0.shape
+    zero = np.zeros(n)
+
+    def rhs(_t, x):
+        q, qdot = x[: n * d].reshape(1, n, d), x[n * d :].reshape(1, n, d)
+        u = closed_loop_force(formation, q, qdot, v, zero, gains) + barrier.forces(q, qdot)
+        return np.concatenate([qdot.ravel(), u.ravel()])
+
+    times = np.linspace(0.0, horizon, 801)
+    x0 = np.concatenate([q0.ravel(), qdot0.ravel()])
+    sol = solve_ivp(rhs, (0.0, horizon), x0, method="DOP853", t_eval=times, rtol=1e-10, atol=1e-10)
+    assert sol.success, sol.message
+    q = sol.y[: n * d].T.reshape(-1, n, d)
+    qdot = sol.y[n * d :].T.reshape(-1, n, d)
+    xi = qdot - v
+    value = 0.5 * np.sum(xi * xi, axis=(1, 2)) + formation.energy(q) + barrier.energy(q)
+    return q, qdot, value
+
+
+def _closest(q):
+    i, j = np.triu_indices(q.shape[1], k=1)
+    return np.linalg.norm(q[:, i] - q[:, j], axis=-1).min(axis=1)
+
+
+def test_the_barrier_keeps_the_folding_distance_example_apart():
+    """From the paper's start, example 2 folds two agents onto one point (docs/paper_results.md);
+    with the barrier the energy V = H^cl + ΣΦ never rises and no pair comes closer than
+    r_min(V(0)), the continuous-time guarantee of docs/theory.md §11."""
+    from formation_envs.tasks import TASKS
+
+    ex = TASKS["distance"].presets["paper"]
+    v = np.asarray(ex.target_velocity, dtype=float)
+    q0 = np.asarray(ex.initial_positions, dtype=float)
+    q, _, value = _closed_loop_with_barrier(ex.formation, q0, np.zeros_like(q0), v, B, 20.0)
+    assert np.all(np.diff(value) <= 1e-9 * value[0])
+    closest = _closest(q)
+    assert closest.min() >= B.min_distance(value[0]) - 1e-9
+    assert closest[-1] > 0.2  # not folded: the two agents stay well apart
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("seed", range(4))
+def test_adversarial_starts_never_break_the_bound(dim, seed):
+    """Random rigid distance formations, two agents thrown straight at each other at up to
+    5 m/s on top of random velocities: V never rises and every pair stays beyond r_min(V(0))."""
+    rng = np.random.default_rng(seed)
+    n = 5
+    shape = rng.uniform(0.0, 2.0, size=(n, dim))
+    pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
+    formation = Formation.from_shape(shape, [Distance(i, j) for i, j in pairs])
+    q0 = shape + rng.normal(scale=0.3, size=shape.shape)
+    qdot0 = rng.normal(scale=0.5, size=shape.shape)
+    a, b = rng.choice(n, size=2, replace=False)
+    gap = q0[b] - q0[a]
+    qdot0[a] += 5.0 * gap / np.linalg.norm(gap)
+    qdot0[b] -= 5.0 * gap / np.linalg.norm(gap)
+    v = rng.normal(size=dim)
+    q, _, value = _closed_loop_with_barrier(formation, q0, qdot0, v, B, 4.0)
+    assert np.all(np.diff(value) <= 1e-9 * value[0])
+    assert _closest(q).min() >= B.min_distance(value[0]) - 1e-9
