@@ -35,7 +35,6 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from formation_envs.constraints import KINDS
-from formation_envs.core import numba_chosen
 from formation_envs.observation import ObservationLayout
 
 Array = np.ndarray
@@ -207,18 +206,13 @@ def formation_force(layout: ObservationLayout, obs: Array, gains: Gains) -> Arra
 
 def _kernel_tables(layout: ObservationLayout, gains: Gains) -> tuple[Array, ...] | None:
     """The numba kernel's tables (:mod:`baselines.passivity_numba`, the same numbers), or None
-    where numpy computes u^f: numba not chosen (:func:`~formation_envs.core.numba_chosen`), a
-    3-D layout, or a type whose term is not the built-in one."""
+    where numpy computes u^f: a 3-D layout, or a type whose term is not the built-in one."""
     return _cached_tables(layout, gains) if _kernel_applies(layout) else None
 
 
 def _kernel_applies(layout: ObservationLayout) -> bool:
     """Whether the numba kernel computes u^f for ``layout`` (:func:`_kernel_tables`)."""
-    return (
-        layout.dim == 2
-        and all(FORCE_TERMS.get(k) is _BUILT_IN.get(k) for k in layout.kinds)
-        and numba_chosen()
-    )
+    return layout.dim == 2 and all(FORCE_TERMS.get(k) is _BUILT_IN.get(k) for k in layout.kinds)
 
 
 @functools.lru_cache(maxsize=32)

@@ -18,14 +18,14 @@ to numpy (``$FORMATION_ENVS_BACKEND``, as the simulator's).
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 
+from formation_envs.jit import njit
 from formation_envs.kernels_numba import KIND_CODES, _max, _min, floor_tiny  # one home
 
 Array = np.ndarray
 
 
-@njit(cache=True, inline="always")
+@njit(inline="always")
 def _row_force(x, offsets, codes, damping):
     """u^f (2 numbers) of one 2-D observation row ``x`` (size,).
 
@@ -105,14 +105,14 @@ def _row_force(x, offsets, codes, damping):
     return acc0, acc1
 
 
-@njit(cache=True)
+@njit
 def _forces(obs, out, offsets, codes, damping):
     """u^f (M, 2) of the M 2-D observation rows ``obs`` (M, size) into ``out``."""
     for row in range(obs.shape[0]):
         out[row, 0], out[row, 1] = _row_force(obs[row], offsets, codes, damping)
 
 
-@njit(cache=True)
+@njit
 def _control(obs, out, offsets, codes, damping, o_vel, drv, d_t, scale, low, high, clip):
     """u_i = u^v_i + u^f_i (then · ``scale`` if > 0, clipped to [low_i, high_i] if ``clip``) of
     the M rows of ``obs`` (M, size), agent i = row mod N: u^v = (D^r_i v*) − D^t ξ_i with

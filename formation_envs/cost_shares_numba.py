@@ -10,14 +10,14 @@ operation: |ξ_i|² and |ũ_i|² as ``einsum`` sums them, Σ_l c_{k,l} in numpy'
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 
+from formation_envs.jit import njit
 from formation_envs.kernels_numba import _pairwise, _sq
 
 Array = np.ndarray
 
 
-@njit(cache=True)
+@njit
 def _rewards(qdot, vstar, masses, force, shares, effort_weight, team, step_reward, beta, out):
     bsz, n, d = qdot.shape
     terms = np.empty(n)

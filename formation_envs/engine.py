@@ -165,12 +165,8 @@ class Engine:
         config: the validated :class:`~formation_envs.config.EnvConfig`.
         num_envs: B.
         threads: threads of the simulator's fused pass (infos and observations) for large
-            batches; default: the cores available (:func:`~formation_envs.core.default_threads`,
-            ``$FORMATION_ENVS_THREADS``). Results do not depend on it.
-        backend: the fused pass's implementation, ``"numpy"`` (the reference), ``"numba"``
-            (the compiled kernel, ``pip install 'formation-envs[fast]'``) or ``"auto"``
-            (:func:`~formation_envs.core.resolve_backend`; default ``$FORMATION_ENVS_BACKEND``,
-            else ``"auto"``). Results do not depend on it.
+            batches; default numba's (:func:`~formation_envs.core.default_threads`). Results do
+            not depend on it.
 
     Besides the state in ``sim`` (``sim.masses``/``sim.friction`` are the *true* plant values,
     which differ from ``config.masses``/``config.friction`` under model mismatch), the engine
@@ -184,7 +180,6 @@ class Engine:
         config: EnvConfig,
         num_envs: int = 1,
         threads: int | None = None,
-        backend: str | None = None,
     ) -> None:
         if isinstance(num_envs, bool) or not isinstance(num_envs, int | np.integer) or num_envs < 1:
             raise ConfigError(f"num_envs must be a positive integer, got {num_envs!r}")
@@ -198,7 +193,6 @@ class Engine:
             np.broadcast_to(config.target_velocity, (b, d)).copy(),
             config.dt,
             threads=threads,
-            backend=backend,
         )
         self.layout = config.layout
         self.rngs = [np.random.default_rng() for _ in range(b)]
@@ -211,11 +205,7 @@ class Engine:
         self.started = np.zeros(b, dtype=bool)  # copies reset at least once: step() needs all
         self._all_started = False
         cond = config.conditions
-        self.perturb = (
-            None
-            if cond.is_nominal
-            else Perturbations(config, self.sim.obs_builder, b, self.sim.backend)
-        )
+        self.perturb = None if cond.is_nominal else Perturbations(config, self.sim.obs_builder, b)
 
     # ------------------------------------------------------------------ reset
     def seed(self, seed: int | None, index: int) -> None:
@@ -339,14 +329,12 @@ class Engine:
             sim.set_state(q_prev[~finite], qdot_prev[~finite], ~finite)
         if pert is not None:
             pert.advance(sim, self.rngs)
-        if pert is None and sim.backend == "numba":  # compiled: no numpy warnings to silence
+        if pert is None:  # compiled: no numpy warnings to silence
             sim.measure(np.float32)
             infos = self.infos(effort)
             obs = sim.observations(np.float32)
         else:
             with np.errstate(over="ignore"):  # a finite float64 state can overflow float32
-                if pert is None:  # the fused pass: infos and observations of the new state
-                    sim.measure(np.float32)
                 infos = self.infos(effort)
                 obs = self.observations()  # with conditions: delayed, noisy, failure-masked
         hamiltonian = infos["hamiltonian"]

@@ -24,10 +24,11 @@ from functools import cached_property
 
 import numba
 import numpy as np
-from numba import njit, prange
+from numba import prange
 
 from formation_envs.constraints import TINY, EdgeGroup
 from formation_envs.formation import Formation
+from formation_envs.jit import njit
 from formation_envs.observation import ObservationBuilder
 
 Array = np.ndarray
@@ -240,7 +241,7 @@ def _gather_tables(
 
 
 # ------------------------------------------------------------------------------ kernels
-@njit(cache=True)
+@njit
 def zoh_step(q, qdot, force, decay, phi1, phi2, mass, unit_mass, q_out, qdot_out) -> bool:
     """The exact ZOH step of :func:`~formation_envs.dynamics.zoh_apply`, the same arithmetic:
     a = u/m (a = u when ``unit_mass``), q⁺ = (φ₁ q̇ + q) + φ₂ a, q̇⁺ = φ₁ a + e^{−a dt} q̇,
@@ -260,7 +261,7 @@ def zoh_step(q, qdot, force, decay, phi1, phi2, mass, unit_mass, q_out, qdot_out
     return not bad
 
 
-@njit(cache=True, inline="always")
+@njit(inline="always")
 def _block(a: Array, lo: int, n: int) -> float:
     """Σ a[lo:lo+n] for n ≤ 128 in numpy's order: left to right below 8 numbers, else 8
     accumulators, combined pairwise, then the rest left to right."""
@@ -290,7 +291,7 @@ def _block(a: Array, lo: int, n: int) -> float:
     return res
 
 
-@njit(cache=True, inline="always")
+@njit(inline="always")
 def _pairwise(a: Array, lo: int, n: int) -> float:
     """Σ a[lo:lo+n] in numpy's order (``np.add.reduce``'s pairwise summation): blocks of up to
     128 numbers (:func:`_block`), above that the sum of the two halves (the first a multiple
@@ -330,7 +331,7 @@ def _pairwise(a: Array, lo: int, n: int) -> float:
             return val
 
 
-@njit(cache=True)
+@njit
 def _sq(x0: float, x1: float, x2: float, d: int) -> float:
     """|x|² as numpy's ``einsum('…i,…i')`` sums it (3-D: its two lanes, (x₀² + x₂²) + x₁²)."""
     if d == 2:
@@ -338,7 +339,7 @@ def _sq(x0: float, x1: float, x2: float, d: int) -> float:
     return (x0 * x0 + x2 * x2) + x1 * x1
 
 
-@njit(cache=True)
+@njit
 def _sq_seq(x0: float, x1: float, x2: float, d: int) -> float:
     """|x|² as ``np.add.reduce`` over the last axis sums it (left to right)."""
     if d == 2:
@@ -346,7 +347,7 @@ def _sq_seq(x0: float, x1: float, x2: float, d: int) -> float:
     return (x0 * x0 + x1 * x1) + x2 * x2
 
 
-@njit(cache=True, inline="always")
+@njit(inline="always")
 def floor_tiny(x: float) -> float:
     """``np.maximum(x, TINY)``: NaN stays NaN."""
     if x != x or x >= TINY:
@@ -354,7 +355,7 @@ def floor_tiny(x: float) -> float:
     return TINY
 
 
-@njit(cache=True, inline="always")
+@njit(inline="always")
 def pair_distance(q, b: int, i: int, j: int, d: int) -> float:
     """|q_j − q_i| of copy b, as ``np.sqrt(einsum)`` of the difference gives it."""
     return np.sqrt(
@@ -367,7 +368,7 @@ def pair_distance(q, b: int, i: int, j: int, d: int) -> float:
     )
 
 
-@njit(cache=True)
+@njit
 def _max(a: float, b: float) -> float:
     """``np.maximum``: NaN if either is NaN."""
     if a != a or b != b:
@@ -375,7 +376,7 @@ def _max(a: float, b: float) -> float:
     return a if a >= b else b
 
 
-@njit(cache=True)
+@njit
 def _min(a: float, b: float) -> float:
     """``np.minimum``: NaN if either is NaN."""
     if a != a or b != b:
@@ -383,7 +384,7 @@ def _min(a: float, b: float) -> float:
     return a if a <= b else b
 
 
-@njit(cache=True)
+@njit
 def _copies(
     lo,
     hi,
@@ -578,7 +579,7 @@ def _copies(
         finite[b] = not bad
 
 
-@njit(cache=True)
+@njit
 def _measure_serial(
     q,
     qdot,
@@ -637,7 +638,7 @@ def _measure_serial(
     )
 
 
-@njit(cache=True, parallel=True)
+@njit(parallel=True)
 def _measure_parallel(
     chunks,
     q,

@@ -4,10 +4,11 @@
 zeroes (failure) the commanded forces, holds the disturbance, draws the plant parameters, keeps
 the delay buffer, builds the perturbed observations and the failure-aware infos. The kernels
 are pure, batched functions; the equations are in the :mod:`formation_envs.conditions`
-docstring and docs/conditions.md. With the simulator's numba backend the observations, the
-actuators, the per-step gust and delay updates and the condition infos (the failed agents, the
-active constraints and the failure-aware values in one call, from the constraint errors of the
-simulator's fused pass) come from :mod:`formation_envs.perturbations_numba` (the same numbers).
+docstring and docs/conditions.md. The observations, the actuators, the per-step gust and
+delay updates and the condition infos (the failed agents, the active constraints and the
+failure-aware values in one call, from the constraint errors of the simulator's fused pass)
+come from :mod:`formation_envs.perturbations_numba`; the numpy code here is the reference the
+tests compare them with (``backend="numpy"``).
 """
 
 from __future__ import annotations
@@ -101,11 +102,11 @@ class Perturbations:
     """
 
     def __init__(
-        self, config: EnvConfig, builder: ObservationBuilder, num_envs: int, backend: str = "numpy"
+        self, config: EnvConfig, builder: ObservationBuilder, num_envs: int, backend: str = "numba"
     ) -> None:
         self.cond: Conditions = config.conditions
-        #: ``"numba"``: the compiled kernels of :mod:`formation_envs.perturbations_numba` (the
-        #: simulator's backend; the same numbers)
+        #: ``"numba"``: the compiled kernels of :mod:`formation_envs.perturbations_numba`;
+        #: ``"numpy"``: the numpy reference the tests compare them with (the same numbers)
         self.backend = backend
         self.config = config
         self.builder = builder

@@ -21,9 +21,9 @@ norms in ``einsum``'s (:mod:`formation_envs.kernels_numba`).
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 
 from formation_envs.constraints import KINDS
+from formation_envs.jit import njit
 from formation_envs.kernels_numba import (
     KIND_CODES,
     _max,
@@ -37,7 +37,7 @@ from formation_envs.kernels_numba import (
 Array = np.ndarray
 
 
-@njit(cache=True)
+@njit
 def observe(
     qm,
     vm,
@@ -178,7 +178,7 @@ def offsets(layout) -> Array:
     )
 
 
-@njit(cache=True)
+@njit
 def failure_infos(
     err,
     active,
@@ -251,7 +251,7 @@ def failure_infos(
             mdist[b] = best
 
 
-@njit(cache=True)
+@njit
 def _actuate(force, limit, by_norm, fails, failed, applied, sat):
     bsz, n, d = force.shape
     for b in range(bsz):
@@ -298,7 +298,7 @@ def actuate(
     return applied, sat
 
 
-@njit(cache=True)
+@njit
 def step_infos(
     steps,
     fail_agent,
@@ -370,7 +370,7 @@ def step_infos(
     return some
 
 
-@njit(cache=True)
+@njit
 def advance(
     gust, draws, a, b_ou, wind, gust_out, disturbance, q, qdot, q_hist, v_hist, head, delayed
 ):

@@ -17,10 +17,12 @@ import ctypes
 from collections.abc import Sequence
 
 import numpy as np
-from numba import carray, njit, types
+from numba import carray, types
 from numba.core import cgutils
 from numba.extending import intrinsic
 from numba.np.random import _constants as zig
+
+from formation_envs.jit import njit
 
 Array = np.ndarray
 
@@ -44,7 +46,7 @@ def _as_pointer(typingctx, address):
     return types.voidptr(address), codegen
 
 
-@njit(cache=True, inline="always")
+@njit(inline="always")
 def _next64(s) -> np.uint64:
     """PCG64's next_uint64 on its state s = [state_lo, state_hi, inc_lo, inc_hi]: state ←
     state · M + inc (mod 2¹²⁸), then the XSL-RR output of the new state."""
@@ -63,12 +65,12 @@ def _next64(s) -> np.uint64:
     return (x >> rot) | (x << ((-rot) & _U63))
 
 
-@njit(cache=True, inline="always")
+@njit(inline="always")
 def _next_double(s) -> float:
     return np.float64(_next64(s) >> _U11) * (1.0 / 9007199254740992.0)
 
 
-@njit(cache=True, inline="always")
+@njit(inline="always")
 def _normal(s, ki, wi, fi) -> float:
     """numpy's ``random_standard_normal``: the 256-step ziggurat."""
     while True:
@@ -94,7 +96,7 @@ def _normal(s, ki, wi, fi) -> float:
             return x
 
 
-@njit(cache=True)
+@njit
 def _fill(addresses, out, ki, wi, fi):
     for b in range(addresses.shape[0]):
         s = carray(_as_pointer(addresses[b]), (4,), np.uint64)

@@ -43,8 +43,9 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from formation_envs import cost_shares_numba
 from formation_envs.config import EnvConfig, make_config
-from formation_envs.cost_shares import CostShares, agent_rewards, check_local_weight
+from formation_envs.cost_shares import CostShares, check_local_weight
 from formation_envs.engine import (
     RESET_OPTIONS,
     Engine,
@@ -107,7 +108,6 @@ class _BatchedTask:
         env_kwargs: dict[str, Any],
         render_modes: Sequence[str] = (),
         threads: int | None = None,
-        backend: str | None = None,
     ) -> None:
         mode = env_kwargs.pop("render_mode", None)
         if mode is not None and mode not in render_modes:
@@ -120,7 +120,7 @@ class _BatchedTask:
         self.task = task
         self.num_copies = _check_num_copies(num_copies)
         self.config: EnvConfig = make_config(task, **env_kwargs)
-        self.engine = Engine(self.config, self.num_copies, threads=threads, backend=backend)
+        self.engine = Engine(self.config, self.num_copies, threads=threads)
         self.layout: ObservationLayout = self.config.layout
         self.n_agents = self.config.n_agents
         self.possible_agents = [f"agent_{i}" for i in range(self.n_agents)]
@@ -228,11 +228,8 @@ class _SharedPolicyVecEnv(_BatchedTask):
         num_copies: number of formation copies B (the VecEnv has ``B · N`` sub-environments).
             The old keyword ``num_envs=`` still means B, with a ``DeprecationWarning``.
         seed: copy c is seeded with ``seed + c`` at the first :meth:`reset`.
-        threads: threads of the engine's fused pass for large batches (default: the cores
-            available; ``$FORMATION_ENVS_THREADS``); results do not depend on it.
-        backend: the engine's fused pass, ``"numpy"``, ``"numba"`` or ``"auto"`` (default
-            ``$FORMATION_ENVS_BACKEND``, else ``"auto"``; :class:`~formation_envs.engine.Engine`);
-            results do not depend on it.
+        threads: threads of the engine's fused pass for large batches (default numba's,
+            ``$NUMBA_NUM_THREADS``); results do not depend on it.
         local_reward: β ∈ [0, 1]; with β > 0 each agent's reward mixes in its own share of the
             copy's per-step cost (:mod:`formation_envs.cost_shares`; the agents' rewards still
             average to the shared reward, and ``"episode"`` returns stay the formation's).
@@ -248,7 +245,6 @@ class _SharedPolicyVecEnv(_BatchedTask):
         *,
         num_envs: int | None = None,
         threads: int | None = None,
-        backend: str | None = None,
         local_reward: float = 0.0,
         **env_kwargs: Any,
     ) -> None:
@@ -259,7 +255,6 @@ class _SharedPolicyVecEnv(_BatchedTask):
             env_kwargs,
             ("rgb_array",),
             threads,
-            backend,
         )
         cfg, n = self.config, self.n_agents
         obs_space = spaces.Box(-np.inf, np.inf, (self.layout.size,), np.float32)
@@ -374,25 +369,11 @@ class _SharedPolicyVecEnv(_BatchedTask):
         eng, sim = self.engine, self.engine.sim
         with np.errstate(invalid="ignore", over="ignore"):
             step_reward = -self.config.dt * res.costs
-        if sim.backend == "numba":  # the same numbers in one compiled pass
-            from formation_envs import cost_shares_numba
-
-            return cost_shares_numba.agent_rewards(
-                sim.qdot, sim.target_velocity, sim.masses, eng.applied_force,
-                self._shares.energy_shares(sim.q, sim.constraint_errors()),
-                self._shares.effort_weight, res.rewards, step_reward, self.local_reward,
-            ).reshape(-1)  # fmt: skip
-        terms = self._shares.terms(
-            sim.q,
-            sim.qdot,
-            sim.masses,
-            sim.target_velocity,
-            eng.applied_force,
-            sim.constraint_errors(),  # shared with the failure-aware infos of this state
-        )
-        with np.errstate(invalid="ignore", over="ignore"):
-            per_agent = agent_rewards(res.rewards, step_reward, terms, self.local_reward)
-        return per_agent.reshape(-1)
+        return cost_shares_numba.agent_rewards(
+            sim.qdot, sim.target_velocity, sim.masses, eng.applied_force,
+            self._shares.energy_shares(sim.q, sim.constraint_errors()),
+            self._shares.effort_weight, res.rewards, step_reward, self.local_reward,
+        ).reshape(-1)  # fmt: skip
 
     def _info_dicts(self, info: dict[str, Array]) -> list[dict[str, Any]]:
         """Per sub-environment info dicts: copy c's engine infos for each of its agents."""
@@ -496,10 +477,8 @@ class FormationVectorEnv(_BatchedTask, VectorEnv):
         is given a seed); autoreset_mode: an ``AutoresetMode`` or its value (``"SameStep"`` …);
         max_episode_steps: gymnasium's name of ``max_steps`` (``gym.make_vec`` passes the
         registered one unless you give it); threads: threads of the engine's fused pass for
-        large batches (default: the cores available; ``$FORMATION_ENVS_THREADS``), results do
-        not depend on it; backend: ``"numpy"``, ``"numba"`` or ``"auto"`` (default
-        ``$FORMATION_ENVS_BACKEND``, else ``"auto"``; :class:`~formation_envs.engine.Engine`),
-        results do not depend on it; **env_kwargs: the task's arguments.
+        large batches (default numba's, ``$NUMBA_NUM_THREADS``), results do not depend on it;
+        **env_kwargs: the task's arguments.
     """
 
     metadata: dict[str, Any] = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
@@ -513,7 +492,6 @@ class FormationVectorEnv(_BatchedTask, VectorEnv):
         max_episode_steps: int | None = None,
         *,
         threads: int | None = None,
-        backend: str | None = None,
         **env_kwargs: Any,
     ) -> None:
         try:
@@ -533,7 +511,7 @@ class FormationVectorEnv(_BatchedTask, VectorEnv):
                 )
             env_kwargs["max_steps"] = max_episode_steps
             env_kwargs.pop("max_cycles", None)
-        self._setup(task, num_envs, env_kwargs, threads=threads, backend=backend)
+        self._setup(task, num_envs, env_kwargs, threads=threads)
         self.num_envs = self.num_copies
         cfg, n = self.config, self.n_agents
         self.single_observation_space = spaces.Box(

@@ -32,10 +32,9 @@ per-agent observations of the own velocity and the relative positions of its nei
 (numpy's BLAS is limited to one thread); formation_envs uses ``--threads`` threads (default:
 the cores available) for large batches; VMAS uses torch's default intra-op threads.
 
-This version's rows run its default backend (``"auto"``: numba when installed, see
-``formation_envs.core.resolve_backend``); with numba installed the numpy backend's rows stand
-beside them (single env, FormationVectorEnv, Engine.step, the breakdown, the goals), and the
-threads table adds numba's ``prange`` crossover. Older versions (``--before``) run numpy.
+This version's rows run its one engine, the compiled fused pass (numba). Older versions
+(``--before``) run their default backend; where they had a numpy backend beside numba, its rows
+stand beside theirs, and the threads table adds numba's ``prange`` crossover.
 
 Peers are optional (``pip install 'formation-envs[bench]'``); a missing one is reported as such.
 Timing: wall clock, each row the best of ``--repeats`` rounds of ``--seconds``.
@@ -90,9 +89,10 @@ def _backend(backend: str | None) -> dict[str, str]:
 
 
 def default_backend() -> str:
-    """The backend this version's engines run by default ("numpy" for older versions)."""
+    """The backend this version's engines run by default: numba for a version whose only
+    engine is compiled (it has ``formation_envs.jit``), numpy for the oldest versions."""
     if not HAS_BACKENDS:
-        return "numpy"
+        return "numba" if importlib.util.find_spec("formation_envs.jit") else "numpy"
     return _engine(1).sim.backend
 
 
@@ -116,7 +116,8 @@ def rate(step: Callable[[], object], per_call: int, seconds: float, repeats: int
 
 # ------------------------------------------------------------------------------ ours
 def pettingzoo_single(backend: str | None = None) -> tuple[Callable[[], object], int]:
-    """The PettingZoo env; ``backend`` through ``$FORMATION_ENVS_BACKEND`` (its only switch)."""
+    """The PettingZoo env; ``backend`` through ``$FORMATION_ENVS_BACKEND`` (older versions'
+    only switch)."""
     if backend is not None:
         os.environ["FORMATION_ENVS_BACKEND"] = backend
     try:
@@ -387,9 +388,9 @@ def thread_rows(batches: list[int], seconds: float) -> dict[str, float]:
     from formation_envs import core
 
     out = {}
-    crossover = core.THREAD_MIN_COPIES
-    backends = [("", "numpy")]  # (key prefix, backend)
-    if HAS_BACKENDS and default_backend() == "numba":
+    crossover = getattr(core, "THREAD_MIN_COPIES", None)  # the numpy pass's (older versions)
+    backends = [] if crossover is None else [("", "numpy")]  # (key prefix, backend)
+    if default_backend() == "numba":
         from formation_envs import kernels_numba
 
         backends.append(("numba:", "numba"))
@@ -398,8 +399,9 @@ def thread_rows(batches: list[int], seconds: float) -> dict[str, float]:
         for b in batches:
             for label, kwargs in (("1", {"threads": 1}), ("default", {})):
                 forced = 1 if label == "default" else None  # force the threaded path
-                core.THREAD_MIN_COPIES = forced or crossover
-                if backend == "numba":
+                if backend == "numpy":
+                    core.THREAD_MIN_COPIES = forced or crossover
+                else:
                     kernels_numba.PARALLEL_MIN_COPIES = forced or numba_crossover
                 step, _ = gym_vector(b, **_backend(backend), **kwargs)
                 step()
@@ -409,8 +411,9 @@ def thread_rows(batches: list[int], seconds: float) -> dict[str, float]:
                     calls += 1
                 out[f"wall:{prefix}{b}:{label}"] = (time.perf_counter() - wall) / calls
                 out[f"cpu:{prefix}{b}:{label}"] = (time.process_time() - cpu) / calls
-    core.THREAD_MIN_COPIES = crossover
-    if len(backends) > 1:
+    if crossover is not None:
+        core.THREAD_MIN_COPIES = crossover
+    if default_backend() == "numba":
         kernels_numba.PARALLEL_MIN_COPIES = numba_crossover
     return out
 
@@ -864,15 +867,12 @@ def main(argv: list[str] | None = None) -> str:
             "ξ = q̇ − v* computed once and shared by H^cl, the errors, the distances, the "
             "observations and the reward; the observations' finiteness is checked chunk by "
             "chunk while they are in cache). Outside a step (`Engine.infos()` after a reset) "
-            'the pass runs without the observations. With `backend="numba"` (the default '
-            "`\"auto\"` when numba is installed: `pip install 'formation-envs[fast]'`) the "
-            "whole pass, and the plant's ZOH step, is one compiled call per step "
-            "(`formation_envs/kernels_numba.py`), bit-identical to the numpy reference "
-            '(tests/test_kernels_numba.py); rows marked numpy force `backend="numpy"`. Large '
-            "batches run on `threads` threads (`threads=` on `Engine` and the vector envs, or "
-            "`$FORMATION_ENVS_THREADS`; default: the cores this process may use): the numpy "
-            "pass from `core.THREAD_MIN_COPIES` copies, the numba kernel (`prange` over "
-            "slices of copies) from `kernels_numba.PARALLEL_MIN_COPIES`; the results are "
+            "the pass runs without the observations. The whole pass, and the plant's ZOH "
+            "step, is one compiled call per step (`formation_envs/kernels_numba.py`), within "
+            "round-off of the numpy reference (tests/oracle.py, tests/test_kernels_numba.py). "
+            "Large batches run on `threads` threads (`threads=` on `Engine` and the vector "
+            "envs; default numba's, `$NUMBA_NUM_THREADS`): the kernel's `prange` over slices "
+            "of copies from `kernels_numba.PARALLEL_MIN_COPIES` copies on; the results are "
             "bit-identical to one thread (tests/test_core.py, tests/test_engine.py, "
             "tests/test_kernels_numba.py).\n\n"
         )

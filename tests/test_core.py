@@ -1,24 +1,19 @@
-"""The simulator's fused pass: threaded slices equal the single-threaded pass bit for bit,
-the observations it keeps are handed over once, and its finiteness flags are exact."""
+"""The simulator's compiled fused pass: within round-off of the numpy reference, the same
+numbers on any number of threads, the observations it keeps are handed over once, and its
+finiteness flags are exact."""
 
 from __future__ import annotations
 
-import os
 import warnings
 
+import numba
 import numpy as np
+import oracle
 import pytest
 
-from formation_envs import TASKS, core
+from formation_envs import TASKS, kernels_numba
 from formation_envs.config import make_config
-from formation_envs.core import (
-    MEASURED_KEYS,
-    THREADS_ENV,
-    FormationSim,
-    all_finite,
-    batch_slices,
-    default_threads,
-)
+from formation_envs.core import MEASURED_KEYS, FormationSim, all_finite, default_threads
 from formation_envs.errors import ConfigError
 from formation_envs.shapes import ring, triangulated
 
@@ -43,26 +38,10 @@ def _state(config, bsz: int, rng: np.random.Generator) -> tuple[np.ndarray, np.n
     return target + 0.3 * rng.normal(size=shape), rng.normal(size=shape)
 
 
-def spy_numpy_pool(monkeypatch) -> list[int]:
-    """Every batch of ≥ 2 copies takes the numpy pass's threaded path; returns the list the
-    pool sizes used are recorded in."""
-    monkeypatch.setattr(core, "THREAD_MIN_COPIES", 2)
-    monkeypatch.setenv(core.BACKEND_ENV, "numpy")  # the numpy pass's threads (numba: its tests)
-    used: list[int] = []
-    pool = core._pool
-
-    def spy(workers: int):
-        used.append(workers)
-        return pool(workers)
-
-    monkeypatch.setattr(core, "_pool", spy)
-    return used
-
-
 @pytest.fixture
-def threaded(monkeypatch) -> list[int]:
-    """Every batch of ≥ 2 copies takes the threaded path; records the pool sizes used."""
-    return spy_numpy_pool(monkeypatch)
+def parallel(monkeypatch) -> None:
+    """Every batch of ≥ 2 copies takes the kernel's parallel path."""
+    monkeypatch.setattr(kernels_numba, "PARALLEL_MIN_COPIES", 2)
 
 
 def _measure(sim: FormationSim, dtype) -> tuple[dict[str, np.ndarray], np.ndarray]:
@@ -71,7 +50,7 @@ def _measure(sim: FormationSim, dtype) -> tuple[dict[str, np.ndarray], np.ndarra
 
 
 def _formations():
-    """Every task's default formation, plus large-N ones (k-d tree and sweep distance paths)."""
+    """Every task's default formation, plus large-N ones (the all-pairs and sweep paths)."""
     cases = [(t, make_config(t)) for t in sorted(TASKS)]
     cases.append(("ring40", make_config("displacement", formation=ring(40, "displacement"))))
     cases.append(("lattice150", make_config("distance", formation=triangulated(150))))
@@ -80,35 +59,32 @@ def _formations():
 
 @pytest.mark.parametrize(("name", "config"), _formations(), ids=[c[0] for c in _formations()])
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
-def test_threaded_pass_equals_single_threaded(name, config, dtype, threaded):
-    """Slices of 37 copies over 1, 2, 3 and 5 threads: the same numbers, bit for bit, as the
-    one-thread pass and as each quantity computed on its own (no fused pass)."""
+def test_fused_pass_equals_the_numpy_reference(name, config, dtype, parallel):
+    """37 copies on 1, 2 and 3 threads: the same numbers, bit for bit, whatever the threads;
+    within round-off of the numpy reference (tests/oracle.py), infos, |e| and observations."""
     rng = np.random.default_rng(zlib_seed(name))
     bsz = 37
     q, qdot = _state(config, bsz, rng)
-    params = np.random.default_rng(1)
-    sims = {th: _sim(config, bsz, th, np.random.default_rng(1)) for th in (1, 2, 3, 5)}
+    sims = {th: _sim(config, bsz, th, np.random.default_rng(1)) for th in (1, 2, 3)}
     for sim in sims.values():
         sim.set_state(q, qdot)
     want_infos, want_obs = _measure(sims[1], dtype)
-    assert threaded == []  # one thread: no pool
-    for th in (2, 3, 5):
+    for th in (2, 3):
         infos, obs = _measure(sims[th], dtype)
         for key in MEASURED_KEYS:
             np.testing.assert_array_equal(infos[key], want_infos[key], err_msg=key)
         np.testing.assert_array_equal(obs, want_obs)
-    assert threaded == [1, 2, 4]  # the caller's thread takes one slice
-    # the unfused quantities of a fresh state: the same numbers
-    alone = _sim(config, bsz, 1, params)
+    oracle.assert_matches(sims[1], want_obs)
+    # the quantities of a fresh state, each asked for alone: the same numbers
+    alone = _sim(config, bsz, 1, np.random.default_rng(1))
     alone.set_state(q, qdot)
     assert np.array_equal(alone.hamiltonian(), want_infos["hamiltonian"])
     assert np.array_equal(alone.formation_error(), want_infos["formation_error"])
     assert np.array_equal(alone.velocity_error(), want_infos["velocity_error"])
     assert np.array_equal(alone.min_distance(), want_infos["min_distance"])
     assert np.array_equal(alone.min_constraint_distance(), want_infos["min_constraint_distance"])
-    # and the observations equal the reference builder (every slot from its own measurements)
-    ref = alone.obs_builder.build_generic(q, qdot, alone.target_velocity)
-    np.testing.assert_allclose(want_obs, ref.astype(dtype), rtol=1e-6, atol=1e-6)
+    some = np.array([3, 0, 36])
+    np.testing.assert_array_equal(alone.observations(dtype, index=some), want_obs[some])
 
 
 def make_engine_threads(config) -> int:
@@ -123,9 +99,9 @@ def zlib_seed(name: str) -> int:
     return zlib.crc32(name.encode())
 
 
-def test_independent_references_of_the_infos():
-    """Distance task, threaded (300 copies ≥ THREAD_MIN_COPIES): H^cl, the errors and both
-    distances against direct numpy formulas written from the definitions (all pairs)."""
+def test_independent_references_of_the_infos(parallel):
+    """Distance task, parallel pass over 300 copies: H^cl, the errors and both distances
+    against direct numpy formulas written from the definitions (all pairs)."""
     config = make_config("distance")
     rng = np.random.default_rng(3)
     bsz = 300
@@ -184,7 +160,7 @@ def test_constraint_errors_are_computed_once_per_state():
 
 
 @pytest.mark.parametrize("threads", [1, 3])
-def test_observation_finiteness_flag_is_exact(threads, threaded):
+def test_observation_finiteness_flag_is_exact(threads, parallel):
     """A float64 state that overflows float32 (or a NaN) in one copy makes the flag False."""
     config = make_config("distance")
     rng = np.random.default_rng(5)
@@ -197,7 +173,7 @@ def test_observation_finiteness_flag_is_exact(threads, threaded):
     qdot[4, 2, 0] = 1e39  # finite in float64, inf in float32
     sim.set_state(q, qdot)
     with np.errstate(over="ignore"), warnings.catch_warnings():
-        warnings.simplefilter("error")  # the worker threads take the caller's error state
+        warnings.simplefilter("error")  # compiled: no numpy warning
         sim.measure(np.float32)
     obs = sim.observations(np.float32)
     assert not np.isfinite(obs).all() and not sim.observations_finite(obs)
@@ -218,25 +194,21 @@ def test_all_finite_is_exact():
     assert not all_finite(z)
 
 
-@pytest.mark.parametrize(("bsz", "parts"), [(1, 1), (5, 2), (37, 3), (8192, 2), (3, 5)])
-def test_batch_slices_cover_the_batch(bsz, parts):
-    slices = batch_slices(bsz, parts)
-    covered = np.concatenate([np.arange(bsz)[s] for s in slices])
-    np.testing.assert_array_equal(covered, np.arange(bsz))
-    sizes = [s.stop - s.start for s in slices]
-    assert len(slices) == min(bsz, parts) and max(sizes) - min(sizes) <= 1
-
-
-def test_threads_default_and_validation(monkeypatch):
-    monkeypatch.delenv(THREADS_ENV, raising=False)
-    assert default_threads() == len(os.sched_getaffinity(0))
-    monkeypatch.setenv(THREADS_ENV, "3")
-    assert default_threads() == 3
+def test_threads_default_and_validation():
+    assert default_threads() == numba.config.NUMBA_NUM_THREADS
     config = make_config("distance")
-    assert make_engine_threads(config) == 3
-    monkeypatch.setenv(THREADS_ENV, "many")
-    with pytest.raises(ConfigError, match=THREADS_ENV):
-        default_threads()
+    assert make_engine_threads(config) == default_threads()
     for bad in (0, -1, 1.5, True, "2"):
         with pytest.raises(ConfigError, match="threads"):
             _sim(config, 2, bad, np.random.default_rng(0))
+
+
+def test_backend_switch_is_gone():
+    """One engine: ``backend=`` is an unknown argument with a clear message."""
+    from formation_envs.engine import Engine
+    from formation_envs.vector import FormationVectorEnv
+
+    with pytest.raises(TypeError, match="backend"):
+        Engine(make_config("distance"), 2, backend="numpy")
+    with pytest.raises(TypeError, match="unknown keyword argument 'backend'"):
+        FormationVectorEnv("distance", 2, backend="numpy")

@@ -5,9 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import test_vector  # the batched-equals-single tests, rerun here on the threaded path
-from test_core import spy_numpy_pool
 
-from formation_envs import TASKS, core
+from formation_envs import TASKS, core, kernels_numba
 from formation_envs.config import make_config
 from formation_envs.engine import Engine
 from formation_envs.errors import ConfigError
@@ -18,10 +17,21 @@ TASK_NAMES = sorted(TASKS)
 
 @pytest.fixture
 def threaded(monkeypatch) -> list[int]:
-    """Every engine built here takes the threaded path for ≥ 2 copies, with 3 threads (so
-    slices are uneven); records the pool sizes used (the test fails if none was)."""
-    monkeypatch.setenv(core.THREADS_ENV, "3")
-    return spy_numpy_pool(monkeypatch)
+    """Every engine built here without ``threads`` takes the kernel's parallel path for ≥ 2
+    copies, with 3 threads (so slices are uneven); records the thread counts of the parallel
+    passes (the test fails if none ran)."""
+    monkeypatch.setattr(core, "default_threads", lambda: 3)
+    monkeypatch.setattr(kernels_numba, "PARALLEL_MIN_COPIES", 2)
+    used: list[int] = []
+    measure = kernels_numba.measure
+
+    def spy(plan, q, *args):
+        if q.shape[0] >= 2 and args[-1] > 1:
+            used.append(args[-1])
+        return measure(plan, q, *args)
+
+    monkeypatch.setattr(kernels_numba, "measure", spy)
+    return used
 
 
 def record_run(engine: Engine, steps: int, seed: int, states: bool = False) -> list:
@@ -53,17 +63,17 @@ def test_threaded_engine_equals_one_thread(task, conditions, threaded):
     cfg = make_config(task, max_steps=7, conditions=conditions)
     one = record_run(Engine(cfg, 11, threads=1), 20, seed=4)
     assert threaded == []
-    three = record_run(Engine(cfg, 11), 20, seed=4)  # threads from the env variable: 3
-    assert threaded and set(threaded) == {2}
+    three = record_run(Engine(cfg, 11), 20, seed=4)  # the default threads: 3
+    assert threaded and set(threaded) == {3}
     assert len(one) == len(three)
     for a, b in zip(one, three, strict=True):
         np.testing.assert_array_equal(a, b)
 
 
 def test_threaded_engine_at_the_real_crossover():
-    """A batch above the real THREAD_MIN_COPIES with 2 threads equals 1 thread, including a
+    """A batch above the real PARALLEL_MIN_COPIES with 2 threads equals 1 thread, including a
     copy that collides (terminated) and one whose state overflows float32 observations."""
-    b = core.THREAD_MIN_COPIES + 7
+    b = kernels_numba.PARALLEL_MIN_COPIES + 7
     cfg = make_config("distance", max_steps=10**6)
     engines = [Engine(cfg, b, threads=t) for t in (1, 2)]
     results = []

@@ -83,11 +83,8 @@ def test_engine_reset_backstop_names_the_reset_option(monkeypatch):
     eng = Engine(make_config("displacement"), 1)
     monkeypatch.setattr("formation_envs.config.MAX_MAGNITUDE", np.inf)
     far = PAPER_START * 1e39  # finite float64; relative positions beyond float32
-    with (
-        pytest.warns(RuntimeWarning, match="overflow"),
-        pytest.raises(ConfigError, match="reset option initial_positions"),
-    ):
-        eng.reset(initial_positions=far)
+    with pytest.raises(ConfigError, match="reset option initial_positions"):
+        eng.reset(initial_positions=far)  # compiled: no numpy overflow warning on the way
     with pytest.raises(ResetNeededError):  # a refused start is no episode
         eng.step(np.zeros((1, 4, 2)))
 

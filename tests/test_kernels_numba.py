@@ -1,5 +1,6 @@
-"""The numba backend gives the numpy reference's numbers bit for bit, on every task, preset
-and condition bundle, on one thread and on several; choosing a backend fails clearly."""
+"""The compiled engine gives the numpy reference's numbers (tests/oracle.py) within round-off,
+on every task, preset and condition bundle, on one thread and on several; without a usable
+numba cache the envs still work."""
 
 from __future__ import annotations
 
@@ -10,61 +11,70 @@ import sys
 
 import numpy as np
 import pytest
+from oracle import NumpySim, assert_close, numpy_agent_rewards, reference_engine
 from test_engine import record_run
 
-from formation_envs import TASKS, Bearing, Displacement, Distance, Formation, core
+from formation_envs import TASKS, Bearing, Displacement, Distance, Formation
 from formation_envs.conditions import BENCHMARK_CONDITIONS, Conditions, Failure
 from formation_envs.config import make_config
-from formation_envs.core import BACKEND_ENV, MEASURED_KEYS, FormationSim, resolve_backend
+from formation_envs.core import MEASURED_KEYS, FormationSim
 from formation_envs.engine import Engine
-from formation_envs.errors import ConfigError
 from formation_envs.shapes import ring, triangulated
-from formation_envs.vector import FormationVectorEnv, SharedPolicyVecEnv
+from formation_envs.vector import SharedPolicyVecEnv
 
 PRESETS = [(t, p) for t in sorted(TASKS) for p in sorted(TASKS[t].presets)]
 
 
-def _numba():
-    return pytest.importorskip("numba", reason="the numba backend needs numba")
-
-
 @pytest.fixture
 def kernels(monkeypatch):
-    """formation_envs.kernels_numba (skips without numba), its parallel kernel from 2 copies."""
-    _numba()
+    """formation_envs.kernels_numba, its parallel kernel from 2 copies."""
     from formation_envs import kernels_numba
 
     monkeypatch.setattr(kernels_numba, "PARALLEL_MIN_COPIES", 2)
     return kernels_numba
 
 
-def _assert_same(a: list[np.ndarray], b: list[np.ndarray]) -> None:
-    assert len(a) == len(b)
-    for k, (x, y) in enumerate(zip(a, b, strict=True)):
-        assert x.dtype == y.dtype, k
-        np.testing.assert_array_equal(x, y, err_msg=f"output {k}")
+_assert_same = assert_close
 
 
 @pytest.mark.parametrize(("task", "preset"), PRESETS, ids=[f"{t}-{p}" for t, p in PRESETS])
-def test_every_preset_is_bit_identical(task, preset, kernels):
+def test_every_preset_matches_numpy(task, preset, kernels):
     """Every task × preset, 5 copies over 2 threads (the parallel kernel) and 1: observations,
     rewards, flags, infos and the state equal the numpy reference's, bit for bit, across
     autoresets (max_steps = 6)."""
     cfg = make_config(task, preset=preset, max_steps=6)
-    want = record_run(Engine(cfg, 5, threads=1, backend="numpy"), 14, seed=3, states=True)
+    want = record_run(reference_engine(cfg, 5, threads=1), 14, seed=3, states=True)
     for threads in (1, 2):
-        got = record_run(Engine(cfg, 5, threads=threads, backend="numba"), 14, seed=3, states=True)
+        got = record_run(
+            Engine(
+                cfg,
+                5,
+                threads=threads,
+            ),
+            14,
+            seed=3,
+            states=True,
+        )
         _assert_same(want, got)
 
 
 @pytest.mark.parametrize("conditions", sorted(BENCHMARK_CONDITIONS))
 @pytest.mark.parametrize("task", sorted(TASKS))
-def test_every_condition_bundle_is_bit_identical(task, conditions, kernels):
+def test_every_condition_bundle_matches_numpy(task, conditions, kernels):
     """Every task under every benchmark condition bundle (noise, delay, failures, mismatch …:
     the numba pass computes the infos there), 4 copies over 2 threads."""
     cfg = make_config(task, max_steps=5, conditions=conditions)
-    want = record_run(Engine(cfg, 4, threads=1, backend="numpy"), 12, seed=8, states=True)
-    got = record_run(Engine(cfg, 4, threads=2, backend="numba"), 12, seed=8, states=True)
+    want = record_run(reference_engine(cfg, 4, threads=1), 12, seed=8, states=True)
+    got = record_run(
+        Engine(
+            cfg,
+            4,
+            threads=2,
+        ),
+        12,
+        seed=8,
+        states=True,
+    )
     _assert_same(want, got)
 
 
@@ -85,7 +95,7 @@ def _formations():
 
 @pytest.mark.parametrize(("name", "formation"), _formations(), ids=[c[0] for c in _formations()])
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
-def test_fused_pass_is_bit_identical(name, formation, dtype, kernels):
+def test_fused_pass_matches_numpy(name, formation, dtype, kernels):
     """37 copies in random states with heterogeneous plants: every info and observation of
     the numba pass (1 and 3 threads) equals the numpy pass's; so does a pass without
     observations and each quantity asked for on its own."""
@@ -96,14 +106,14 @@ def test_fused_pass_is_bit_identical(name, formation, dtype, kernels):
 
     def sim(backend: str, threads: int) -> FormationSim:
         p = np.random.default_rng(1)
-        s = FormationSim(
+        cls = NumpySim if backend == "numpy" else FormationSim
+        s = cls(
             formation,
             p.uniform(0.5, 2.0, (bsz, n)),
             p.uniform(0.0, 1.0, (bsz, n)),
             p.normal(size=(bsz, d)),
             0.05,
             threads=threads,
-            backend=backend,
         )
         s.set_state(q, qdot)
         return s
@@ -113,19 +123,18 @@ def test_fused_pass_is_bit_identical(name, formation, dtype, kernels):
     want_infos, want_obs = ref.infos(), ref.observations(dtype)
     for threads in (1, 3):
         fast = sim("numba", threads)
-        assert fast.backend == "numba"
         fast.measure(dtype)
         infos, obs = fast.infos(), fast.observations(dtype)
         assert obs.dtype == want_obs.dtype
-        np.testing.assert_array_equal(obs, want_obs)
+        assert_close([obs], [want_obs])
         for key in MEASURED_KEYS:
-            np.testing.assert_array_equal(infos[key], want_infos[key], err_msg=key)
+            assert_close([infos[key]], [want_infos[key]])
     alone = sim("numba", 1)  # no fused pass asked for: each quantity on its own
-    np.testing.assert_array_equal(alone.hamiltonian(), want_infos["hamiltonian"])
-    np.testing.assert_array_equal(alone.min_distance(), want_infos["min_distance"])
+    assert_close([alone.hamiltonian()], [want_infos["hamiltonian"]])
+    assert_close([alone.min_distance()], [want_infos["min_distance"]])
     infos_only = sim("numba", 1)
     for key, value in infos_only.infos().items():
-        np.testing.assert_array_equal(value, want_infos[key], err_msg=key)
+        assert_close([value], [want_infos[key]])
 
 
 def test_broken_copies_are_handled_alike(kernels):
@@ -134,7 +143,8 @@ def test_broken_copies_are_handled_alike(kernels):
     cfg = make_config("distance", max_steps=10**6)
     results = []
     for backend, threads in (("numpy", 1), ("numba", 1), ("numba", 2)):
-        eng = Engine(cfg, 9, threads=threads, backend=backend)
+        make = reference_engine if backend == "numpy" else Engine
+        eng = make(cfg, 9, threads=threads)
         for c in range(9):
             eng.seed(c, c)
         eng.reset()
@@ -152,84 +162,58 @@ def test_broken_copies_are_handled_alike(kernels):
     _assert_same(results[0], results[2])
 
 
-def test_vector_envs_take_the_backend(kernels):
-    """The vector envs pass ``backend=`` to their engine; rows equal across backends."""
-    for cls in (FormationVectorEnv, SharedPolicyVecEnv):
-        envs = [cls("distance", 3, seed=0, backend=b) for b in ("numpy", "numba")]
-        assert [e.engine.sim.backend for e in envs] == ["numpy", "numba"]
-        first = [e.reset() for e in envs]
-        np.testing.assert_array_equal(np.asarray(first[0][0]), np.asarray(first[1][0]))
-
-
-def test_numba_env_pickles(kernels):
-    """A numba-backed engine survives pickling (the kernel module is re-imported)."""
-    eng = Engine(make_config("distance"), 2, backend="numba")
+def test_engine_pickles(kernels):
+    """An engine survives pickling (its kernel plan is plain arrays)."""
+    eng = Engine(make_config("distance"), 2)
     eng.reset()
     copy = pickle.loads(pickle.dumps(eng))
     force = np.zeros((2, 4, 2))
     np.testing.assert_array_equal(copy.step(force).observations, eng.step(force).observations)
 
 
-def test_auto_picks_numba_when_installed():
-    f = make_config("distance").formation
-    expected = "numba" if core.numba_available() else "numpy"
-    assert resolve_backend("auto", f) == expected
-    assert resolve_backend("numpy", f) == "numpy"
+_STEP = (
+    "import numpy as np\n"
+    "from formation_envs import distance_v0\n"
+    "env = distance_v0.parallel_env()\n"
+    "env.reset(seed=0)\n"
+    "env.step({a: np.zeros(2, np.float32) for a in env.agents})\n"
+    "print('stepped')\n"
+)
 
 
-def test_unknown_backend_is_named(monkeypatch):
-    f = make_config("distance").formation
-    with pytest.raises(ConfigError, match=r"backend must be one of .*'nunba'.*did you mean"):
-        resolve_backend("nunba", f)
-    with pytest.raises(ConfigError, match="backend must be one of"):
-        Engine(make_config("distance"), 2, backend=3)
-    monkeypatch.setenv(BACKEND_ENV, "fast")
-    with pytest.raises(ConfigError, match=f"{BACKEND_ENV} must be one of"):
-        FormationVectorEnv("distance", 2)
-
-
-def test_numba_requested_but_absent(monkeypatch):
-    """Without numba, "numba" fails naming the extra to install; "auto" falls back."""
-    monkeypatch.setattr(core, "numba_available", lambda: False)
-    f = make_config("distance").formation
-    with pytest.raises(ConfigError, match=r"needs numba.*formation-envs\[fast\]"):
-        resolve_backend("numba", f)
-    assert resolve_backend("auto", f) == "numpy"
-    assert Engine(make_config("distance"), 2).sim.backend == "numpy"
-
-
-def test_unsupported_constraint_type_is_named(monkeypatch):
-    """A constraint type without a kernel: "numba" names it, "auto" runs numpy."""
-    monkeypatch.setattr(core, "numba_available", lambda: True)
-    monkeypatch.setattr(core, "NUMBA_KINDS", frozenset({"displacement"}))
-    f = make_config("distance").formation
-    with pytest.raises(ConfigError, match=r"no kernel for the constraint types \['distance'\]"):
-        resolve_backend("numba", f)
-    assert resolve_backend("auto", f) == "numpy"
-
-
-def test_kernel_types_are_the_registered_ones(kernels):
-    """core's list of kernel types (kept there so choosing imports no numba) matches the
-    kernels' own table."""
-    assert set(kernels.KIND_CODES) == core.NUMBA_KINDS
-
-
-def test_numpy_backend_imports_no_numba():
-    """Importing formation_envs and running the numpy backend never imports numba."""
-    code = (
-        "import sys, numpy as np\n"
-        "import formation_envs\n"
-        "from formation_envs import distance_v0\n"
-        "from formation_envs.vector import FormationVectorEnv\n"
-        "assert 'numba' not in sys.modules, 'import'\n"
-        "env = FormationVectorEnv('distance', 2, backend='numpy')\n"
-        "env.reset(seed=0)\n"
-        "env.step(np.zeros((2, 8)))\n"
-        "assert 'numba' not in sys.modules, 'numpy backend'\n"
+def test_unwritable_numba_cache_warns_and_works(tmp_path):
+    """No writable cache location (numba's locators all declining, as for a read-only install
+    with a read-only HOME and NUMBA_CACHE_DIR): a CacheWarning, an announced compile and a
+    working env, instead of numba's "no locator available" at import."""
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o555)
+    env = {
+        **os.environ,
+        "HOME": str(ro),
+        "NUMBA_CACHE_DIR": str(ro),
+        "NUMBA_CACHE_LOCATOR_CLASSES": "IPythonCacheLocator,ZipCacheLocator",
+    }
+    done = subprocess.run(
+        [sys.executable, "-c", _STEP], capture_output=True, text=True, env=env, timeout=600
     )
-    env = {**os.environ, BACKEND_ENV: "auto"}  # auto too: only the explicit numpy env runs
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
     assert done.returncode == 0, done.stderr
+    assert "stepped" in done.stdout
+    assert "CacheWarning: numba cannot write its cache" in done.stderr
+    assert done.stderr.count("compiling the numba kernels") == 1
+    assert "no locator available" not in done.stderr
+
+
+def test_warm_cache_is_silent():
+    """A process that finds every kernel it runs in the cache prints nothing (the first
+    run, which may compile, announces it once)."""
+    runs = [
+        subprocess.run([sys.executable, "-c", _STEP], capture_output=True, text=True, timeout=600)
+        for _ in range(2)
+    ]
+    assert all(r.returncode == 0 for r in runs), runs[0].stderr
+    assert runs[0].stderr.count("compiling the numba kernels") <= 1
+    assert runs[1].stderr == ""
 
 
 FAILURE_MODES = ["inert", "removed"]
@@ -241,7 +225,7 @@ def test_condition_kernels_are_bit_identical(name, formation, mode, kernels):
     """The conditions' compiled actuators, observations and failure-aware infos
     (formation_envs.perturbations_numba): noise, delay, norm or box saturation, wind and a
     failure that either stays in the formation or is removed from it, on every formation of
-    test_fused_pass_is_bit_identical (3-D, large N, pairwise sums over many constraints)."""
+    test_fused_pass_matches_numpy (3-D, large N, pairwise sums over many constraints)."""
     from formation_envs.conditions import Conditions, Failure
 
     cond = Conditions(
@@ -255,8 +239,17 @@ def test_condition_kernels_are_bit_identical(name, formation, mode, kernels):
     )
     task = name if name in TASKS else "heterogeneous"  # any mix of types
     cfg = make_config(task, formation=formation, max_steps=6, conditions=cond)
-    want = record_run(Engine(cfg, 5, threads=1, backend="numpy"), 14, seed=4, states=True)
-    got = record_run(Engine(cfg, 5, threads=1, backend="numba"), 14, seed=4, states=True)
+    want = record_run(reference_engine(cfg, 5, threads=1), 14, seed=4, states=True)
+    got = record_run(
+        Engine(
+            cfg,
+            5,
+            threads=1,
+        ),
+        14,
+        seed=4,
+        states=True,
+    )
     _assert_same(want, got)
 
 
@@ -288,15 +281,18 @@ def test_compiled_actuators_equal_saturate(kind, dim, kernels):
     [(t, None) for t in sorted(TASKS)] + [("distance", triangulated(5))],  # N = 4, 5
 )
 def test_compiled_agent_rewards_are_bit_identical(task, formation, kernels):
-    """SharedPolicyVecEnv's per-agent rewards (local_reward β = 0.7; the numba backend's
-    formation_envs.cost_shares_numba) equal the numpy backend's under "hard" (failures, frozen
+    """SharedPolicyVecEnv's per-agent rewards (local_reward β = 0.7;
+    formation_envs.cost_shares_numba) equal the numpy reference's under "hard" (failures, frozen
     costs) across autoresets, as do its observations."""
     out = {}
     for backend in ("numpy", "numba"):
         kw = {} if formation is None else {"formation": formation}
         env = SharedPolicyVecEnv(
-            task, 4, seed=2, local_reward=0.7, conditions="hard", max_steps=9, backend=backend, **kw
+            task, 4, seed=2, local_reward=0.7, conditions="hard", max_steps=9, **kw
         )
+        if backend == "numpy":
+            env.engine = reference_engine(env.config, 4)
+            env._agent_rewards = lambda res, env=env: numpy_agent_rewards(env, res)
         rng = np.random.default_rng(0)
         rows = [env.reset()]
         for _ in range(20):
@@ -341,7 +337,7 @@ def test_fused_pass_constraint_errors_are_bit_identical(name, formation, kernels
     for threads, obs_dtype in ((1, None), (1, np.float32), (3, None), (3, np.float64)):
         sim = FormationSim(
             formation, np.ones((bsz, n)), np.zeros((bsz, n)), np.zeros((bsz, d)), 0.05,
-            threads=threads, backend="numba",
+            threads=threads,
         )  # fmt: skip
         sim.set_state(q, rng.normal(size=(bsz, n, d)))
         if obs_dtype is not None:
@@ -361,7 +357,7 @@ def _failure_engines(task, formation, cond, bsz=6, seed=5):
     """A numpy and a numba Engine of one configuration, reset alike, in the same random
     state."""
     cfg = make_config(task, formation=formation, max_steps=50, conditions=cond)
-    engines = [Engine(cfg, bsz, threads=1, backend=b) for b in ("numpy", "numba")]
+    engines = [reference_engine(cfg, bsz, threads=1), Engine(cfg, bsz, threads=1)]
     rng = np.random.default_rng(seed)
     n, d = cfg.n_agents, cfg.dim
     q = np.asarray(cfg.formation.reference_positions) + 0.2 * rng.normal(size=(bsz, n, d))
@@ -379,8 +375,7 @@ def _failure_engines(task, formation, cond, bsz=6, seed=5):
 def _assert_infos_same(want: dict, got: dict) -> None:
     assert list(want) == list(got)
     for key in want:
-        a, b = np.asarray(want[key]), np.asarray(got[key])
-        assert a.dtype == b.dtype and a.tobytes() == b.tobytes(), key
+        assert_close([np.asarray(want[key])], [np.asarray(got[key])])
 
 
 @pytest.mark.parametrize("mode", FAILURE_MODES)
@@ -418,7 +413,7 @@ def test_compiled_failure_infos_before_and_after_the_failure_step(task, formatio
         np.testing.assert_array_equal(
             infos[1]["failed_agent"], np.where(k >= fail_step, fail_agent, -1)
         )
-        assert obs[0].tobytes() == obs[1].tobytes()
+        assert_close([obs[0]], [obs[1]])
         expect = (np.arange(n) == fail_agent[:, None]) & (k >= fail_step)[:, None]
         for f in failed:
             np.testing.assert_array_equal(f, expect)

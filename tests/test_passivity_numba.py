@@ -13,7 +13,6 @@ import baselines.passivity as passivity
 from baselines import Gains, PassivityController, formation_force
 from formation_envs import TASKS
 from formation_envs.config import make_config
-from formation_envs.core import BACKEND_ENV
 from formation_envs.engine import Engine
 from formation_envs.observation import ObservationLayout
 
@@ -86,8 +85,8 @@ def test_kernel_on_non_finite_and_signed_zero_entries():
 
 
 def test_where_numpy_computes(monkeypatch):
-    """numpy's path for float32 input, a 3-D layout, a replaced force term and
-    $FORMATION_ENVS_BACKEND=numpy (the kernel is not called); the kernel's otherwise."""
+    """numpy's path for float32 input, a 3-D layout and a replaced force term (the kernel is
+    not called); the kernel's otherwise."""
     from baselines import passivity_numba
 
     layout, obs = closed_loop_observations("distance", "paper", steps=8)
@@ -104,12 +103,6 @@ def test_where_numpy_computes(monkeypatch):
     monkeypatch.setitem(
         passivity.FORCE_TERMS, "distance", lambda f, d: passivity.distance_force(f, d)
     )
-    assert formation_force(layout, obs, GAINS).tobytes() == want.tobytes()
-    monkeypatch.undo()
-    monkeypatch.setattr(
-        passivity_numba, "formation_force", lambda *a: calls.append(1) or kernel(*a)
-    )
-    monkeypatch.setenv(BACKEND_ENV, "numpy")
     assert formation_force(layout, obs, GAINS).tobytes() == want.tobytes()
     assert calls == [1]
 
@@ -132,9 +125,9 @@ def test_controller_batch_is_numpys_bit_for_bit(task, preset, monkeypatch):
         cfg = make_config(task, preset=preset, conditions="hard", friction=0.25, **cfg_kw)
         ctrl = PassivityController.from_config(cfg, GAINS, **ctrl_kw)  # D^r v* ≠ 0
         for o in (obs, big, obs.astype(np.float32)):
-            monkeypatch.delenv(BACKEND_ENV, raising=False)
             got = ctrl.batch(o)
-            monkeypatch.setenv(BACKEND_ENV, "numpy")
-            want = ctrl.batch(o)
+            with monkeypatch.context() as m:  # numpy's path
+                m.setattr(passivity, "_kernel_applies", lambda layout: False)
+                want = ctrl.batch(o)
             assert got.shape == want.shape and got.tobytes() == want.tobytes(), (cfg_kw, ctrl_kw)
     assert np.abs(PassivityController.from_config(cfg, GAINS).batch(big)).max() == cfg.max_force

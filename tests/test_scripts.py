@@ -42,9 +42,7 @@ def test_benchmark_reduced_with_before(tmp_path):
     assert "infos (H^cl, errors, distances) + observations" in report
     assert "PettingZoo dict layer" in report
     assert "--before HEAD" in text
-    if importlib.util.find_spec("numba") is not None:  # the numba rows beside the numpy ones
-        assert "numpy backend" in report and "numba backend" in report
-        assert "| numba (prange) |" in report and "after, numba, num_envs = 1" in report
+    assert "numba backend" in report and "| numba (prange) |" in report
 
 
 def test_benchmark_rejects_bad_arguments():

@@ -171,15 +171,16 @@ def test_unseeded_rng_is_named():
 def test_wrong_plant_is_named(monkeypatch):
     """A plant whose position update ignores the force held over the step (explicit Euler in
     q) instead of the exact zero-order hold."""
-    exact = formation_envs.core.zoh_apply
+    sim_cls = formation_envs.core.FormationSim
+    exact = sim_cls.step
 
-    def euler_position(q, qdot, force, c):
-        q_next, qdot_next = exact(q, qdot, force, c)
+    def euler_position(self, force):
+        exact(self, force)
+        c = self._zoh
         acc = force if c.masses is None else force / c.masses
-        return q_next - c.phi2 * acc, qdot_next
+        self.set_state(self.q - c.phi2 * acc, self.qdot)
 
-    monkeypatch.setattr(formation_envs.core, "zoh_apply", euler_position)
-    monkeypatch.setenv(formation_envs.core.BACKEND_ENV, "numpy")  # the patched plant's backend
+    monkeypatch.setattr(sim_cls, "step", euler_position)
     report = check_formation_env(
         lambda: distance_v0.parallel_env(max_steps=SHORT), raise_on_failure=False
     )
