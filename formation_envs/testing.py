@@ -264,7 +264,7 @@ def check_sb3_vecenv(s: _Subject) -> None:
     """:class:`~formation_envs.vector.SharedPolicyVecEnv` sanity: shapes, dtypes, spaces,
     one info dict per sub-environment, finite rewards."""
     _require_sb3()
-    from formation_envs.vector import SharedPolicyVecEnv
+    from formation_envs.sb3 import SharedPolicyVecEnv
 
     venv = SharedPolicyVecEnv(s.task, 2, seed=s.seeds[0], **s.kwargs())
     k = venv.num_envs
@@ -317,7 +317,8 @@ def check_determinism(s: _Subject) -> None:
 
 def check_vector_matches_single(s: _Subject) -> None:
     """Copy c of each vector form equals the env reset with ``seed + c`` (same forces)."""
-    from formation_envs.vector import FormationVectorEnv, SharedPolicyVecEnv
+    from formation_envs.sb3 import SharedPolicyVecEnv
+    from formation_envs.vector import FormationVectorEnv
 
     sb3 = importlib.util.find_spec("stable_baselines3") is not None
     forms = {"FormationVectorEnv": FormationVectorEnv}

@@ -657,33 +657,6 @@ class FormationVectorEnv(_BatchedTask, VectorEnv):
         return out
 
 
-def _shared_policy_class() -> type:
-    """``SharedPolicyVecEnv``: :class:`_SharedPolicyVecEnv` on SB3's ``VecEnv``, built on first
-    use so that importing this module does not import stable-baselines3 (and torch)."""
-    cls = globals().get("SharedPolicyVecEnv")
-    if cls is not None:
-        return cls
-    try:
-        from stable_baselines3.common.vec_env.base_vec_env import VecEnv
-    except ImportError as exc:  # pragma: no cover - exercised only without the extra
-        raise ImportError(
-            "SharedPolicyVecEnv needs stable-baselines3: pip install 'formation-envs[rl]'"
-        ) from exc
-    cls = type(
-        "SharedPolicyVecEnv",
-        (_SharedPolicyVecEnv, VecEnv),
-        {"__doc__": _SharedPolicyVecEnv.__doc__, "__module__": __name__},
-    )
-    globals()["SharedPolicyVecEnv"] = cls  # later look-ups skip __getattr__
-    return cls
-
-
-def __getattr__(name: str) -> Any:
-    if name == "SharedPolicyVecEnv":
-        return _shared_policy_class()
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
 def make_vector_env(
     task: str,
     num_copies: int | None = None,
@@ -698,5 +671,7 @@ def make_vector_env(
     :class:`SharedPolicyVecEnv`. ``num_envs=`` is the deprecated name of ``num_copies``."""
     b = _resolve_num_copies(num_copies, num_envs)
     if shared_policy:
-        return __getattr__("SharedPolicyVecEnv")(task, b, seed=seed, **env_kwargs)
+        from formation_envs.sb3 import SharedPolicyVecEnv  # imports stable-baselines3
+
+        return SharedPolicyVecEnv(task, b, seed=seed, **env_kwargs)
     return FormationVectorEnv(task, b, seed=seed, **env_kwargs)

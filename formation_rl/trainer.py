@@ -65,7 +65,7 @@ def make_base_env(cfg: TrainConfig):
     ``VecMonitor``; the shared env reports its formation episodes itself)."""
     from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
 
-    from formation_envs.vector import SharedPolicyVecEnv
+    from formation_envs.sb3 import SharedPolicyVecEnv
     from formation_rl.wrappers import ResidualGymWrapper, ResidualVecEnv
 
     kw = cfg.env_args

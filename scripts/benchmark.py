@@ -63,8 +63,9 @@ import numpy as np  # noqa: E402
 from formation_envs import distance_v0  # noqa: E402
 from formation_envs.config import make_config  # noqa: E402
 from formation_envs.engine import Engine  # noqa: E402
+from formation_envs.sb3 import SharedPolicyVecEnv  # noqa: E402
 from formation_envs.shapes import ring, triangulated  # noqa: E402
-from formation_envs.vector import FormationVectorEnv, SharedPolicyVecEnv  # noqa: E402
+from formation_envs.vector import FormationVectorEnv  # noqa: E402
 
 BATCHES = (1, 32, 1024, 8192)
 SIZES = (4, 16, 64, 256, 1024)

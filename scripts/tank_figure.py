@@ -24,8 +24,8 @@ import numpy as np
 
 from formation_envs.engine import Engine
 from formation_envs.env import FormationParallelEnv
+from formation_envs.sb3 import SharedPolicyVecEnv
 from formation_envs.tasks import TASKS
-from formation_envs.vector import SharedPolicyVecEnv
 from formation_rl.baseline import baseline_controller
 from formation_rl.wrappers import ResidualParallelEnv, ResidualVecEnv
 

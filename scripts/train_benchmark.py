@@ -105,7 +105,7 @@ def instrument(timer: PhaseTimer) -> None:
     from stable_baselines3.common.vec_env import VecNormalize
 
     from baselines.passivity import PassivityController
-    from formation_envs.vector import SharedPolicyVecEnv
+    from formation_envs.sb3 import SharedPolicyVecEnv
     from formation_rl import curves, ppo, runs, trainer
     from formation_rl.normalize import FastVecNormalize
     from formation_rl.stagger import StaggeredStarts

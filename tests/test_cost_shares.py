@@ -10,8 +10,8 @@ import pytest
 from baselines import PassivityController
 from formation_envs.cost_shares import CostShares, agent_rewards
 from formation_envs.errors import ConfigError
+from formation_envs.sb3 import SharedPolicyVecEnv
 from formation_envs.tasks import TASKS
-from formation_envs.vector import SharedPolicyVecEnv
 
 
 def _loop_terms(formation, q, qdot, masses, v_star, force, w_u):

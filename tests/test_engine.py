@@ -10,7 +10,8 @@ from formation_envs import TASKS, core, kernels_numba
 from formation_envs.config import make_config
 from formation_envs.engine import Engine
 from formation_envs.errors import ConfigError
-from formation_envs.vector import FormationVectorEnv, SharedPolicyVecEnv
+from formation_envs.sb3 import SharedPolicyVecEnv
+from formation_envs.vector import FormationVectorEnv
 
 TASK_NAMES = sorted(TASKS)
 

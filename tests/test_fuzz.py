@@ -32,7 +32,8 @@ from formation_envs.conditions import BENCHMARK_CONDITIONS, CONDITION_FIELDS  # 
 from formation_envs.config import make_config  # noqa: E402
 from formation_envs.errors import ActionError, FormationError  # noqa: E402
 from formation_envs.gym_env import FormationGymEnv  # noqa: E402
-from formation_envs.vector import FormationVectorEnv, SharedPolicyVecEnv  # noqa: E402
+from formation_envs.sb3 import SharedPolicyVecEnv  # noqa: E402
+from formation_envs.vector import FormationVectorEnv  # noqa: E402
 
 #: A fifth constraint type on another branch; fuzzed as soon as the package exports it.
 SignedArea = getattr(formation_envs, "SignedArea", None)

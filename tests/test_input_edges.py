@@ -19,7 +19,8 @@ from formation_envs.errors import (
     ResetNeededError,
 )
 from formation_envs.gym_env import FormationGymEnv
-from formation_envs.vector import FormationVectorEnv, SharedPolicyVecEnv
+from formation_envs.sb3 import SharedPolicyVecEnv
+from formation_envs.vector import FormationVectorEnv
 
 PAPER_START = np.array([[1.0, 1.0], [2.0, 1.0], [2.0, 2.0], [3.0, 2.0]])
 

@@ -19,8 +19,8 @@ from formation_envs.conditions import BENCHMARK_CONDITIONS, Conditions, Failure
 from formation_envs.config import make_config
 from formation_envs.core import MEASURED_KEYS, FormationSim
 from formation_envs.engine import Engine
+from formation_envs.sb3 import SharedPolicyVecEnv
 from formation_envs.shapes import ring, triangulated
-from formation_envs.vector import SharedPolicyVecEnv
 
 PRESETS = [(t, p) for t in sorted(TASKS) for p in sorted(TASKS[t].presets)]
 

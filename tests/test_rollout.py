@@ -327,7 +327,7 @@ def test_every_env_form_and_a_config_give_the_same_episodes():
     import gymnasium as gym
 
     from formation_envs.config import make_config
-    from formation_envs.vector import SharedPolicyVecEnv
+    from formation_envs.sb3 import SharedPolicyVecEnv
 
     pz = make_env("distance", None, "windy", max_steps=20)
     pol = load_policy("baseline", pz)

@@ -14,8 +14,9 @@ from formation_envs.core import FormationSim
 from formation_envs.env import FormationParallelEnv
 from formation_envs.formation import closest_pair
 from formation_envs.gym_env import FormationGymEnv
+from formation_envs.sb3 import SharedPolicyVecEnv
 from formation_envs.shapes import ring
-from formation_envs.vector import FormationVectorEnv, SharedPolicyVecEnv, make_vector_env
+from formation_envs.vector import FormationVectorEnv, make_vector_env
 
 TASK_NAMES = sorted(TASKS)
 _ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -608,10 +609,11 @@ def test_importing_vector_does_not_import_torch_or_sb3():
         "import sys, formation_envs.vector as v; "
         "bad = [m for m in ('torch', 'stable_baselines3') if m in sys.modules]; "
         "assert not bad, bad; "
-        "cls = v.SharedPolicyVecEnv; "
+        "assert not hasattr(v, 'SharedPolicyVecEnv'); "  # SB3's class lives in its adapter
+        "from formation_envs.sb3 import SharedPolicyVecEnv as cls; "
         "assert 'stable_baselines3' in sys.modules; "
         "from stable_baselines3.common.vec_env import VecEnv; "
-        "assert issubclass(cls, VecEnv) and v.SharedPolicyVecEnv is cls"
+        "assert issubclass(cls, VecEnv)"
     )
     env = {**__import__("os").environ, "PYTHONPATH": str(_ROOT)}
     subprocess.run([sys.executable, "-c", code], check=True, cwd=str(_ROOT), env=env)

@@ -15,7 +15,7 @@ from baselines import PassivityController  # noqa: E402
 from baselines.evaluate import main as evaluate_main  # noqa: E402
 from formation_envs.env import FormationParallelEnv  # noqa: E402
 from formation_envs.perturbations import saturate  # noqa: E402
-from formation_envs.vector import SharedPolicyVecEnv  # noqa: E402
+from formation_envs.sb3 import SharedPolicyVecEnv  # noqa: E402
 from formation_rl.policy import load_run_policy  # noqa: E402
 from formation_rl.tank import DEFAULT_CAPACITY, DEFAULT_INITIAL  # noqa: E402
 from formation_rl.wrappers import ResidualGymWrapper, ResidualParallelEnv, ResidualVecEnv  # noqa: E402

@@ -7,7 +7,7 @@ import pytest
 
 pytest.importorskip("stable_baselines3")
 
-from formation_envs.vector import SharedPolicyVecEnv  # noqa: E402
+from formation_envs.sb3 import SharedPolicyVecEnv  # noqa: E402
 from formation_rl.cli import build_parser, config_from_args  # noqa: E402
 from formation_rl.config import TrainConfig  # noqa: E402
 from formation_rl.stagger import StaggeredStarts, start_phases  # noqa: E402

@@ -21,8 +21,8 @@ from formation_envs import Bearing, Displacement, Distance, Formation  # noqa: E
 from formation_envs.config import make_config  # noqa: E402
 from formation_envs.engine import Engine  # noqa: E402
 from formation_envs.perturbations import saturate  # noqa: E402
+from formation_envs.sb3 import SharedPolicyVecEnv  # noqa: E402
 from formation_envs.tasks import TASKS  # noqa: E402
-from formation_envs.vector import SharedPolicyVecEnv  # noqa: E402
 from formation_rl.action_maps import ActionMap, make_action_map  # noqa: E402
 from formation_rl.baseline import baseline_controller  # noqa: E402
 from formation_rl.tank import (  # noqa: E402

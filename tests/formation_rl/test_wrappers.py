@@ -10,7 +10,7 @@ import pytest
 
 import formation_envs
 from baselines import PassivityController
-from formation_envs.vector import SharedPolicyVecEnv
+from formation_envs.sb3 import SharedPolicyVecEnv
 from formation_rl.wrappers import ResidualGymWrapper, ResidualParallelEnv, ResidualVecEnv
 
 TASK_NAMES = sorted(formation_envs.TASKS)
