@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from baselines.passivity import Gains
+from baselines.gains import Gains
 from formation_envs.formation import Formation
 
 Array = np.ndarray

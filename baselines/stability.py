@@ -37,7 +37,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from baselines.passivity import Gains
+from baselines.gains import Gains
 from baselines.reference import closed_loop_force
 from formation_envs.config import _per_agent
 from formation_envs.dynamics import zoh_coefficients
@@ -223,7 +223,7 @@ def max_stable_dt(
     Args:
         config_or_formation: a :class:`~formation_envs.Formation` or an env config
             (``env.unwrapped.config``: its formation, nominal m_i, D^r_i and v*).
-        gains: the baseline's :class:`~baselines.passivity.Gains` (paper values by default).
+        gains: the baseline's :class:`~baselines.gains.Gains` (paper values by default).
         masses: m_i, a number or (N,) (default: the config's, else 1).
         friction: D^r_i ≥ 0, a number or (N,) (default: the config's, else 0).
         target_velocity: v* (default: the config's, else 0; the bound does not depend on it for
