@@ -29,7 +29,7 @@ from __future__ import annotations
 import math
 import textwrap
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field, fields, make_dataclass, replace
+from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 import numpy as np
@@ -199,116 +199,73 @@ class Failure:
 # --------------------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class ConditionField:
-    """One realistic-condition option: the :class:`Conditions` field and the env keyword.
+def _option(default: Any, doc: str, check: Callable[[str, Any], Any]) -> Any:
+    """A :class:`Conditions` field: its default ("off"), its documentation and its validator
+    ``check(name, value)`` (the normalised value, or a ConfigError naming the option)."""
+    return field(default=default, metadata={"doc": doc, "check": check})
 
-    ``check(name, value)`` returns the normalised value or raises a
-    :class:`~formation_envs.errors.ConfigError` naming the option. ``default`` is "off".
+
+@dataclass(frozen=True)
+class Conditions:
+    """Realistic conditions of an env, all off by default (see the module docstring).
+
+    Each field's documentation and validator are in its metadata (``doc``, ``check``);
+    :data:`CONDITION_TABLE` lists them, and the env keywords and their help are derived
+    from it.
     """
 
-    name: str
-    type: str
-    default: Any
-    doc: str
-    check: Callable[[str, Any], Any]
-
-
-#: The realistic-condition options, in keyword order. ``Conditions``, the env keywords, their
-#: documentation and the tests' "all off" settings are all derived from this table.
-CONDITION_TABLE: tuple[ConditionField, ...] = (
-    ConditionField(
-        "force_limit",
-        "float | None",
+    force_limit: float | None = _option(
         None,
         "actuator bound L (N), or None (off); the action space becomes [−L, L]^d "
         "(L must not exceed max_force)",
         _optional_positive,
-    ),
-    ConditionField(
-        "force_limit_kind",
-        "str",
+    )
+    force_limit_kind: str = _option(
         "norm",
         '"norm" (ũ_i = u_i · min(1, L/|u_i|)) or "box" (ũ_i = clip(u_i, −L, L))',
         _force_limit_kind,
-    ),
-    ConditionField(
-        "mass_range",
-        "tuple[float, float] | None",
+    )
+    mass_range: tuple[float, float] | None = _option(
         None,
         "(lo, hi) factors > 0: the plant's m_i = m̄_i · U(lo, hi), per episode and agent",
         _mass_range,
-    ),
-    ConditionField(
-        "friction_range",
-        "tuple[float, float] | None",
+    )
+    friction_range: tuple[float, float] | None = _option(
         None,
         "(lo, hi) offsets: the plant's D^r_i = D̄^r_i + U(lo, hi), per episode and agent (≥ 0)",
         _friction_range,
-    ),
-    ConditionField(
-        "obs_noise_std",
-        "float",
+    )
+    obs_noise_std: float = _option(
         0.0,
         "σ ≥ 0 of the Gaussian noise on every relative measurement and the own ξ_i (m, m/s)",
         _nonnegative,
-    ),
-    ConditionField(
-        "wind",
-        "tuple[float, ...] | None",
+    )
+    wind: tuple[float, ...] | None = _option(
         None,
         "constant force (N) on every agent, d numbers (a 2-vector in 3-D is horizontal)",
         _wind,
-    ),
-    ConditionField(
-        "gust_std",
-        "float",
-        0.0,
-        "stationary std σ ≥ 0 (N) of each agent's Ornstein–Uhlenbeck gust force",
-        _nonnegative,
-    ),
-    ConditionField("gust_tau", "float", 1.0, "gust correlation time τ > 0 (s)", _positive),
-    ConditionField(
-        "delay_steps",
-        "int",
+    )
+    gust_std: float = _option(
+        0.0, "stationary std σ ≥ 0 (N) of each agent's Ornstein–Uhlenbeck gust force", _nonnegative
+    )
+    gust_tau: float = _option(1.0, "gust correlation time τ > 0 (s)", _positive)
+    delay_steps: int = _option(
         0,
         f"k, age in control steps of the relative measurements (0 ≤ k < max_steps, "
         f"k ≤ {MAX_DELAY_STEPS})",
         _delay_steps,
-    ),
-    ConditionField(
-        "failure",
-        "Failure | None",
+    )
+    failure: Failure | None = _option(
         None,
         'None, a Failure or dict(agent=, time=, mode="inert" | "removed"): one agent stops '
         "applying force and its constraints drop out",
         _failure,
-    ),
-)
-
-#: The option names, in table order.
-CONDITION_FIELDS: tuple[str, ...] = tuple(f.name for f in CONDITION_TABLE)
-
-
-def conditions_doc(indent: str = "    ", width: int = 96) -> str:
-    """The options as a docstring section: one wrapped ``name``: doc (default) item each."""
-    items = []
-    for f in CONDITION_TABLE:
-        text = f"``{f.name}``: {f.doc} (default ``{f.default!r}``)."
-        items.append(
-            textwrap.fill(
-                text, width, initial_indent=indent + "* ", subsequent_indent=indent + "  "
-            )
-        )
-    return "\n".join(items)
-
-
-class _ConditionsBase:
-    """What :class:`Conditions` adds to its table-made fields: validation and queries."""
+    )
 
     def __post_init__(self) -> None:
-        for f in CONDITION_TABLE:
-            object.__setattr__(self, f.name, f.check(f.name, getattr(self, f.name)))
+        for f in fields(self):
+            check = f.metadata["check"]
+            object.__setattr__(self, f.name, check(f.name, getattr(self, f.name)))
 
     # ---------------------------------------------------------------- which options are on
     @property
@@ -384,17 +341,43 @@ class _ConditionsBase:
         return "; ".join(parts) or "none (the paper's setting)"
 
 
-Conditions = make_dataclass(
-    "Conditions",
-    [(f.name, f.type, field(default=f.default)) for f in CONDITION_TABLE],
-    bases=(_ConditionsBase,),
-    frozen=True,
+@dataclass(frozen=True)
+class ConditionField:
+    """One realistic-condition option, as :class:`Conditions` declares it: the field and env
+    keyword ``name``, its type (as written), its default ("off"), its documentation and its
+    validator ``check(name, value)``."""
+
+    name: str
+    type: str
+    default: Any
+    doc: str
+    check: Callable[[str, Any], Any]
+
+
+#: The realistic-condition options, in keyword order, read from :class:`Conditions`' fields.
+CONDITION_TABLE: tuple[ConditionField, ...] = tuple(
+    ConditionField(f.name, str(f.type), f.default, f.metadata["doc"], f.metadata["check"])
+    for f in fields(Conditions)
 )
-Conditions.__module__ = __name__
-Conditions.__doc__ = (
-    "Realistic conditions of an env, all off by default (see the module docstring); the fields "
-    "come from :data:`CONDITION_TABLE`.\n\n    Args:\n" + conditions_doc(indent="        ")
-)
+
+#: The option names, in table order.
+CONDITION_FIELDS: tuple[str, ...] = tuple(f.name for f in CONDITION_TABLE)
+
+
+def conditions_doc(indent: str = "    ", width: int = 96) -> str:
+    """The options as a docstring section: one wrapped ``name``: doc (default) item each."""
+    items = []
+    for f in CONDITION_TABLE:
+        text = f"``{f.name}``: {f.doc} (default ``{f.default!r}``)."
+        items.append(
+            textwrap.fill(
+                text, width, initial_indent=indent + "* ", subsequent_indent=indent + "  "
+            )
+        )
+    return "\n".join(items)
+
+
+Conditions.__doc__ += "\n    Args:\n" + conditions_doc(indent="        ")
 
 
 #: The fixed benchmark bundles (docs/conditions.md): every comparison uses these.
