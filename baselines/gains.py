@@ -8,7 +8,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from formation_envs.constraints import KINDS
+from formation_envs.constraints import KINDS, REGISTRY
 
 
 @dataclass(frozen=True)
@@ -49,11 +49,6 @@ class Gains:
         return getattr(self, DAMPING_GAIN[kind])
 
 
-#: The :class:`Gains` field holding each constraint type's formation damping D.
-DAMPING_GAIN: dict[str, str] = {
-    "displacement": "D_f",
-    "distance": "D_d",
-    "bearing": "D_b",
-    "angle": "d_a",
-    "signed_area": "D_s",
-}
+#: The :class:`Gains` field holding each constraint type's formation damping D (each type's
+#: ``damping_gain``, from the constraint registry).
+DAMPING_GAIN: dict[str, str] = {kind: spec.damping_gain for kind, spec in REGISTRY.items()}

@@ -20,7 +20,16 @@ from __future__ import annotations
 import numpy as np
 
 from formation_envs.jit import njit
-from formation_envs.kernels_numba import KIND_CODES, _max, _min, floor_tiny  # one home
+from formation_envs.kernels_numba import (  # one home of the codes and the helpers
+    ANGLE,
+    BEARING,
+    DISPLACEMENT,
+    DISTANCE,
+    KIND_CODES,
+    _max,
+    _min,
+    floor_tiny,
+)
 
 Array = np.ndarray
 
@@ -52,13 +61,13 @@ def _row_force(x, offsets, codes, damping):
         code = codes[kind]
         damp = damping[code]
         e, r1, w1 = s + o_err, s + o_r1, s + o_w1
-        if code == 0:  # (r − r*) + D^f w
+        if code == DISPLACEMENT:  # (r − r*) + D^f w
             t0 = x[e] + damp * x[w1]
             t1 = x[e + 1] + damp * x[w1 + 1]
-        elif code == 1:  # r (e + D^d rᵀw)
+        elif code == DISTANCE:  # r (e + D^d rᵀw)
             tau = x[e] + damp * (0.0 + x[r1] * x[w1] + x[r1 + 1] * x[w1 + 1])
             t0, t1 = x[r1] * tau, x[r1 + 1] * tau
-        elif code == 2:  # P_r/|r| (e + D^b P_r w/|r|)
+        elif code == BEARING:  # P_r/|r| (e + D^b P_r w/|r|)
             n1 = floor_tiny(np.sqrt(0.0 + x[r1] * x[r1] + x[r1 + 1] * x[r1 + 1]))
             s0, s1 = x[r1] / n1, x[r1 + 1] / n1
             sw = 0.0 + s0 * x[w1] + s1 * x[w1 + 1]
@@ -66,7 +75,7 @@ def _row_force(x, offsets, codes, damping):
             g1 = x[e + 1] + (damp * (x[w1 + 1] - s1 * sw)) / n1
             sg = 0.0 + s0 * g0 + s1 * g1
             t0, t1 = (g0 - s0 * sg) / n1, (g1 - s1 * sg) / n1
-        elif code == 3:  # ∓g (e + d^a ė), 2-D
+        elif code == ANGLE:  # ∓g (e + d^a ė), 2-D
             r2, w2 = s + o_r2, s + o_w2
             a0, a1, b0, b1 = x[r1], x[r1 + 1], x[r2], x[r2 + 1]
             da0, da1, db0, db1 = x[w1], x[w1 + 1], x[w2], x[w2 + 1]

@@ -26,21 +26,23 @@ import numba
 import numpy as np
 from numba import prange
 
-from formation_envs.constraints import TINY, EdgeGroup
+from formation_envs.constraints import KINDS, TINY, EdgeGroup
 from formation_envs.formation import Formation
 from formation_envs.jit import njit
 from formation_envs.observation import ObservationBuilder
 
 Array = np.ndarray
 
-#: Constraint types the kernels implement, and their codes in the plan tables.
+#: The constraint types the kernels implement, each coded by its registry position (the
+#: registry is the one source of the order and the codes).
 KIND_CODES: dict[str, int] = {
-    "displacement": 0,
-    "distance": 1,
-    "bearing": 2,
-    "angle": 3,
-    "signed_area": 4,
+    kind: KINDS.index(kind)
+    for kind in ("displacement", "distance", "bearing", "angle", "signed_area")
 }
+#: The codes the kernels branch on (compile-time constants).
+DISPLACEMENT, DISTANCE, BEARING, ANGLE, SIGNED_AREA = (
+    KIND_CODES[k] for k in ("displacement", "distance", "bearing", "angle", "signed_area")
+)
 #: From this many copies on the kernel runs over the copies on ``threads`` threads (below, the
 #: serial kernel: a parallel launch costs more than it saves). On the idle 2-core machine two
 #: threads were 0.89x one thread at 32 copies and 1.08-1.47x from 1024 to 8192 (docs/benchmark.md,
@@ -449,19 +451,19 @@ def _copies(
         first = True
         for g in range(groups.shape[0]):
             code, first_m, cnt = groups[g, 0], groups[g, 1], groups[g, 2]
-            vector = code == 0 or code == 2
+            vector = code == DISPLACEMENT or code == BEARING
             for m in range(first_m, first_m + cnt):
                 a, h, c = cons[m, 1], cons[m, 2], cons[m, 3]
-                if code <= 2:  # edge z = q_head − q_tail
+                if code == DISPLACEMENT or code == DISTANCE or code == BEARING:  # edge z
                     z0 = q[b, h, 0] - q[b, a, 0]
                     z1 = q[b, h, 1] - q[b, a, 1]
                     z2 = q[b, h, 2] - q[b, a, 2] if d == 3 else 0.0
-                    if code == 0:
+                    if code == DISPLACEMENT:
                         err[m, 0] = z0 - ctarget[m, 0]
                         err[m, 1] = z1 - ctarget[m, 1]
                         if d == 3:
                             err[m, 2] = z2 - ctarget[m, 2]
-                    elif code == 1:
+                    elif code == DISTANCE:
                         err[m, 0] = _sq(z0, z1, z2, d) - ctarget[m, 0]
                     else:
                         r = max(np.sqrt(_sq(z0, z1, z2, d)), TINY)
@@ -469,7 +471,7 @@ def _copies(
                         err[m, 1] = z1 / r - ctarget[m, 1]
                         if d == 3:
                             err[m, 2] = z2 / r - ctarget[m, 2]
-                elif code == 3:  # angle at a between h (= b) and c, 2-D
+                elif code == ANGLE:  # angle at a between h (= b) and c, 2-D
                     u0, u1 = q[b, h, 0] - q[b, a, 0], q[b, h, 1] - q[b, a, 1]
                     w0, w1 = q[b, c, 0] - q[b, a, 0], q[b, c, 1] - q[b, a, 1]
                     ru = max(np.sqrt(u0 * u0 + u1 * u1), TINY)
@@ -546,7 +548,7 @@ def _copies(
             a, o1, o2 = rows[r, 2], rows[r, 3], rows[r, 4]
             r10, r11 = q[b, o1, 0] - q[b, a, 0], q[b, o1, 1] - q[b, a, 1]
             r20, r21 = q[b, o2, 0] - q[b, a, 0], q[b, o2, 1] - q[b, a, 1]
-            if rows[r, 1] == 3:  # angle from a member: cos ∠(va, vb) − cos θ*
+            if rows[r, 1] == ANGLE:  # angle from a member: cos ∠(va, vb) − cos θ*
                 if rvertex[r]:
                     a0, a1, b0, b1 = r10, r11, r20, r21
                 else:

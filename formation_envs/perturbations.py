@@ -23,11 +23,8 @@ from formation_envs.conditions import FAILURE_WINDOW, Conditions
 from formation_envs.constraints import KINDS, REGISTRY, members
 from formation_envs.dynamics import closed_loop_hamiltonian
 from formation_envs.formation import Formation
+from formation_envs.kernels_numba import KIND_CODES
 from formation_envs.observation import ObservationBuilder
-
-#: The constraint types whose slot errors the numba observations implement
-#: (:mod:`formation_envs.perturbations_numba`; kept here so the numpy path imports no numba).
-OBSERVE_KINDS = ("displacement", "distance", "bearing", "angle", "signed_area")
 
 if TYPE_CHECKING:  # config imports conditions; keep the runtime free of import cycles
     from formation_envs.config import EnvConfig
@@ -183,8 +180,8 @@ class Perturbations:
             )
         self._slot_rows: dict[int, Array] = {}  # batch size -> (B, R, slot) with static fields
         self._kernel_plan: tuple[Array, ...] | None = None  # the numba observe's tables
-        #: whether the numba observe implements every type (a newer type: the numpy path)
-        self._observe_kernel = set(self.config.formation.kinds) <= set(OBSERVE_KINDS)
+        #: whether the compiled observe implements every type (a newer type: the numpy path)
+        self._observe_kernel = set(self.config.formation.kinds) <= set(KIND_CODES)
         self._no_active = np.ones((1, len(self.config.formation.constraints)), dtype=bool)
         self._no_failed = np.zeros((1, self.n), dtype=bool)
         self._no_field = np.empty((0, self.n, self.d))  # the numba advance's "no such output"

@@ -25,6 +25,10 @@ import numpy as np
 from formation_envs.constraints import KINDS
 from formation_envs.jit import njit
 from formation_envs.kernels_numba import (
+    ANGLE,
+    BEARING,
+    DISPLACEMENT,
+    DISTANCE,
     KIND_CODES,
     _max,
     _min,
@@ -105,22 +109,22 @@ def observe(
             for c in range(ssize):
                 slot[c] = static[r, c]
             # the slot error of the row's type from the (noisy) r1, r2
-            if code == 0:  # r1 − z*
+            if code == DISPLACEMENT:  # r1 − z*
                 for c in range(d):
                     slot[o_err + c] = r1[c] - target[r, c]
-            elif code == 1:  # |r1|² − d*²
+            elif code == DISTANCE:  # |r1|² − d*²
                 sq = 0.0
                 for c in range(d):
                     sq += r1[c] * r1[c]
                 slot[o_err] = sq - target[r, 0] * target[r, 0]
-            elif code == 2:  # unit(r1) − s*
+            elif code == BEARING:  # unit(r1) − s*
                 sq = 0.0
                 for c in range(d):
                     sq += r1[c] * r1[c]
                 nr = floor_tiny(np.sqrt(sq))
                 for c in range(d):
                     slot[o_err + c] = r1[c] / nr - target[r, c]
-            elif code == 3:  # cos ∠(va, vb) − cos θ*, 2-D
+            elif code == ANGLE:  # cos ∠(va, vb) − cos θ*, 2-D
                 if vertex:
                     a0, a1, b0, b1 = r1[0], r1[1], r2[0], r2[1]
                 else:
@@ -152,8 +156,8 @@ def observe(
 
 def plan(builder) -> tuple[Array, ...]:
     """(rows, target, static) of :func:`observe` for an ``ObservationBuilder`` whose types are
-    all in :data:`formation_envs.perturbations.OBSERVE_KINDS` (codes 0 … 4 of
-    :data:`formation_envs.kernels_numba.KIND_CODES`)."""
+    all in :data:`formation_envs.kernels_numba.KIND_CODES` (the codes the kernel branches
+    on)."""
     inc = builder.inc
     codes = np.array([KIND_CODES[KINDS[k]] for k in inc.kind.tolist()], dtype=np.int64)
     rows = np.stack(

@@ -162,6 +162,26 @@ def test_broken_copies_are_handled_alike(kernels):
     _assert_same(results[0], results[2])
 
 
+def test_type_without_a_compiled_error_is_named(monkeypatch):
+    """A registered type the kernels do not implement: a ConfigError naming it and the file to
+    add it to, at construction."""
+    from formation_envs import kernels_numba
+    from formation_envs.errors import ConfigError
+
+    codes = {k: v for k, v in kernels_numba.KIND_CODES.items() if k != "distance"}
+    monkeypatch.setattr(kernels_numba, "KIND_CODES", codes)
+    with pytest.raises(ConfigError, match=r"\['distance'\] have no compiled error.*kernels_numba"):
+        Engine(make_config("distance"), 2)
+
+
+def test_codes_are_the_registry_positions():
+    from formation_envs import kernels_numba
+    from formation_envs.constraints import KINDS
+
+    assert all(KINDS[code] == kind for kind, code in kernels_numba.KIND_CODES.items())
+    assert set(kernels_numba.KIND_CODES) == set(KINDS)  # every registered type is compiled
+
+
 def test_engine_pickles(kernels):
     """An engine survives pickling (its kernel plan is plain arrays)."""
     eng = Engine(make_config("distance"), 2)

@@ -5,9 +5,9 @@ frozen dataclass) and its batched kernels (:mod:`formation_envs.constraints.base
 interface). The registration below fixes the canonical order of the types
 (``Formation.groups``, the observation one-hot); new types go at the end.
 
-To add a type: write ``formation_envs/constraints/<type>.py`` (a :class:`ConstraintSpec` and
-its :class:`ConstraintGroup`), register it below, and give ``baselines.passivity`` its force
-term (``FORCE_TERMS``, ``DAMPING_GAIN``).
+To add a type: write ``formation_envs/constraints/<type>.py`` (a :class:`ConstraintSpec`, whose
+``damping_gain`` names its ``baselines.Gains`` field, and its :class:`ConstraintGroup`),
+register it below, and give ``baselines.passivity`` its force term (``FORCE_TERMS``).
 
 Example (a unit triangle: distances, and the counter-clockwise signed area ½)::
 

@@ -133,6 +133,7 @@ class Angle(ConstraintSpec):
     rotation_invariant: ClassVar[bool] = True
     scaling_invariant: ClassVar[bool] = True
     symbol: ClassVar[str] = r"\theta"
+    damping_gain: ClassVar[str] = "d_a"
     dims: ClassVar[tuple[int, ...]] = (2,)
     group_type: ClassVar[type] = AngleGroup
 

@@ -50,6 +50,7 @@ class ConstraintSpec(ABC):
         energy_weight: w with energy = w |e|² per constraint (the energy term of H).
         vector_error: the error is a d-vector (else a scalar).
         symbol: the constraint's symbol in figure labels (``d`` for d_1 …).
+        damping_gain: the ``baselines.Gains`` field of its formation damping (``"D_d"`` …).
         dims: the dimensions d the type supports.
     """
 
@@ -63,6 +64,7 @@ class ConstraintSpec(ABC):
     length_power: ClassVar[int] = 0
     vector_error: ClassVar[bool] = False
     symbol: ClassVar[str]
+    damping_gain: ClassVar[str]
     dims: ClassVar[tuple[int, ...]] = (2, 3)
     group_type: ClassVar[type[ConstraintGroup]]
     target: Any

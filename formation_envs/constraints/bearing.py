@@ -56,6 +56,7 @@ class Bearing(EdgeSpec):
     scaling_invariant: ClassVar[bool] = True
     vector_error: ClassVar[bool] = True
     symbol: ClassVar[str] = "s"
+    damping_gain: ClassVar[str] = "D_b"
     group_type: ClassVar[type] = BearingGroup
 
     def check_target(self, dim: int) -> None:

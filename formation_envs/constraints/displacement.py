@@ -50,6 +50,7 @@ class Displacement(EdgeSpec):
     length_power: ClassVar[int] = 1
     vector_error: ClassVar[bool] = True
     symbol: ClassVar[str] = "z"
+    damping_gain: ClassVar[str] = "D_f"
     group_type: ClassVar[type] = DisplacementGroup
 
     def check_target(self, dim: int) -> None:

@@ -51,6 +51,7 @@ class Distance(EdgeSpec):
     length_power: ClassVar[int] = 2
     energy_weight: ClassVar[float] = 0.25
     symbol: ClassVar[str] = "d"
+    damping_gain: ClassVar[str] = "D_d"
     head_sign: ClassVar[float] = 1.0  # |z|² is the same from both ends
     group_type: ClassVar[type] = DistanceGroup
 

@@ -130,6 +130,7 @@ class SignedArea(ConstraintSpec):
     scaling_invariant: ClassVar[bool] = False
     length_power: ClassVar[int] = 2
     symbol: ClassVar[str] = "A"
+    damping_gain: ClassVar[str] = "D_s"
     dims: ClassVar[tuple[int, ...]] = (2,)
     group_type: ClassVar[type] = SignedAreaGroup
 
