@@ -31,7 +31,6 @@ formation of the original types keeps the v0 layout (K = 4) whatever types are a
 
 from __future__ import annotations
 
-import threading
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -56,18 +55,6 @@ SLOT_FIELDS: tuple[str, ...] = (
 #: The kind one-hot's minimum width: the v0 layout's four columns (displacement, distance,
 #: bearing, angle), kept for every formation of those types (module docstring).
 BASE_KIND_COLUMNS = 4
-#: From this many copies on, observations are built batch-last (the same numbers, fewer and
-#: longer memory runs); below, slot by slot.
-BATCH_LAST_MIN = 64
-#: Guards adding scratch buffers (rare; module-level so builders stay copyable and picklable).
-_SCRATCH_LOCK = threading.Lock()
-#: Raw unit dtypes by byte width: a d-wide field moves as one element (bit copies).
-_UNITS = {4: np.dtype(np.uint32), 8: np.dtype(np.uint64), 16: np.dtype(np.complex128)}
-
-
-def _units(x: Array, d: int) -> Array:
-    """View (…, d) with a contiguous last axis as (…) raw units of d numbers each."""
-    return x.view(_UNITS[d * x.itemsize])[..., 0]
 
 
 @dataclass(frozen=True)
@@ -98,11 +85,6 @@ class ObservationLayout:
 
     def width(self, name: str) -> int:
         return {"mask": 1, "kind": self.n_kinds, "is_vertex": 1}.get(name, self.dim)
-
-    @property
-    def d_aligned(self) -> bool:
-        """Every field starts at a multiple of d (the batch-last builder's requirement)."""
-        return (2 + self.n_kinds) % self.dim == 0
 
     @cached_property
     def slot_offsets(self) -> dict[str, slice]:
@@ -306,7 +288,6 @@ class ObservationBuilder:
         self._static = static
 
         self._plan = _fast_plan(formation, self.inc, self.layout, static)
-        self._scratch_bufs: dict[tuple[int, np.dtype, int], Array] = {}
 
     def relative(self, q: Array, qdot: Array) -> tuple[Array, Array, Array, Array]:
         """r1, w1, r2, w2 per incidence row, each (B, R, d)."""
@@ -354,18 +335,9 @@ class ObservationBuilder:
         order. Relative measurements are gathered per slot and written straight into the
         result; an edge's error is computed once and seen as ±e from its two ends.
         ``out``: a C-contiguous (B, N, size) array of ``dtype`` to fill instead of a new one.
-        From ``BATCH_LAST_MIN`` copies on, built batch-last (:meth:`_build_batch_last`).
         """
         plan, lay = self._plan, self.layout
         bsz, n, d = q.shape
-        if (
-            bsz >= BATCH_LAST_MIN
-            and lay.d_aligned
-            and d * np.dtype(dtype).itemsize in _UNITS
-            and d * 8 in _UNITS
-            and (out is None or out.flags.c_contiguous)
-        ):
-            return self._build_batch_last(q, qdot, xi, errors, np.dtype(dtype), out)
         k, size = lay.max_degree, lay.size
         obs = np.empty((bsz, n, size), dtype=dtype) if out is None else out
         obs[...] = plan.templates[np.dtype(dtype)]
@@ -401,78 +373,6 @@ class ObservationBuilder:
             err_field[...] = placed.reshape(shape)
         else:
             np.multiply(placed.reshape(shape), plan.err_sign.reshape(n, k, 1), out=err_field)
-        return obs
-
-    def _scratch(self, bsz: int, dtype: np.dtype) -> Array:
-        """A (N, size/d, B, d) batch-last buffer whose static fields hold the template (kept
-        between calls, a few shapes at most: only the measured fields are rewritten). One per
-        thread: the simulator's threaded pass builds slices concurrently."""
-        key = (bsz, dtype, threading.get_ident())
-        buf = self._scratch_bufs.get(key)
-        if buf is None:
-            lay, n, d = self.layout, self.formation.n_agents, self.formation.dim
-            buf = np.empty((n, lay.size // d, bsz, d), dtype)
-            buf[...] = self._plan.templates[dtype].reshape(n, lay.size // d, 1, d)
-            with _SCRATCH_LOCK:  # rare (a new shape): threads may add concurrently
-                if len(self._scratch_bufs) >= 8:  # a full chunk and the last one, per thread
-                    self._scratch_bufs.pop(next(iter(self._scratch_bufs)))
-                self._scratch_bufs[key] = buf
-        return buf
-
-    def _build_batch_last(
-        self,
-        q: Array,
-        qdot: Array,
-        xi: Array,
-        errors: list[Array],
-        dtype: np.dtype,
-        out: Array | None,
-    ) -> Array:
-        """:meth:`build_from_errors` for many copies, the same numbers: every field is written
-        as rows that are contiguous over the batch, then one transpose of d-wide units (raw bit
-        copies) gives (B, N, size). Needs every field d-aligned (``layout.d_aligned``)."""
-        plan, lay = self._plan, self.layout
-        bsz, n, d = q.shape
-        k, su, nu = lay.max_degree, lay.slot_size // d, lay.size // d
-        off = lay.slot_offsets
-        buf = self._scratch(bsz, dtype)  # (N, nu, B, d)
-        xi_units = _units(np.ascontiguousarray(xi, dtype=dtype), d)
-        _units(buf[:, 0], d)[...] = xi_units.T  # velocity error ξ
-        state = np.empty((n, 2, bsz, d))  # [q | q̇] per agent, batch-last
-        _units(state[:, 0], d)[...] = _units(np.ascontiguousarray(q), d).T
-        _units(state[:, 1], d)[...] = _units(np.ascontiguousarray(qdot), d).T
-        own = np.take(state, plan.agent, axis=0).reshape(n, k, 2, bsz, d)
-        slots = buf[:, 1:].reshape(n, k, su, bsz, d)
-        for other, name in ((plan.other1, "r1"), (plan.other2, "r2")):
-            if other is not None:  # [r | w] = [q_j − q_i | q̇_j − q̇_i]
-                u = off[name].start // d
-                rel = np.take(state, other, axis=0).reshape(n, k, 2, bsz, d)
-                np.subtract(rel, own, out=slots[:, :, u : u + 2])
-        ue = off["error"].start // d
-        rows = self._error_rows(q, errors)
-        if plan.scalar_error:  # scalar errors only: (e, 0, …), no sign
-            stacked = np.concatenate([e.T for e in rows] + [np.zeros((1, bsz))], axis=0)
-            placed = np.take(stacked, plan.err_index, axis=0)
-            slots[:, :, ue, :, 0] = placed.reshape(n, k, bsz)
-        else:
-            blocks = []
-            for e in rows:
-                field = np.zeros((e.shape[1], bsz, d))
-                if e.ndim == 2:  # scalar rows: (e, 0, …)
-                    field[..., 0] = e.T
-                else:
-                    _units(field, d)[...] = _units(np.ascontiguousarray(e), d).T
-                blocks.append(field)
-            blocks.append(np.zeros((1, bsz, d)))
-            placed = np.take(np.concatenate(blocks, axis=0), plan.err_index, axis=0)
-            placed = placed.reshape(n, k, bsz, d)
-            if plan.err_sign is None:
-                slots[:, :, ue] = placed
-            else:
-                np.multiply(placed, plan.err_sign.reshape(n, k, 1, 1), out=slots[:, :, ue])
-        obs = np.empty((bsz, n, lay.size), dtype=dtype) if out is None else out
-        flat = _units(buf, d).reshape(n * nu, bsz)
-        _units(obs.reshape(bsz, n * nu, d), d)[...] = flat.T
         return obs
 
     def _error_rows(self, q: Array, errors: list[Array]) -> list[Array]:

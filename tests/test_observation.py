@@ -22,7 +22,7 @@ TASK_NAMES = sorted(TASKS)
         *(lambda t=t: make_config(t).formation for t in TASK_NAMES),
     ],
 )
-@pytest.mark.parametrize("batch", [4, 70])  # 70 ≥ BATCH_LAST_MIN: the batch-last path
+@pytest.mark.parametrize("batch", [4, 70])
 def test_fast_observations_equal_the_reference_builder(make, batch):
     """The per-edge fast paths give the same numbers as the slot-by-slot reference."""
     formation = make()
@@ -30,7 +30,7 @@ def test_fast_observations_equal_the_reference_builder(make, batch):
     rng = np.random.default_rng(0)
     shape = (batch, formation.n_agents, formation.dim)
     v = rng.normal(size=(batch, formation.dim))
-    for _ in range(2):  # the second call reuses the batch-last scratch buffer
+    for _ in range(2):
         q = formation.reference_positions + rng.normal(scale=0.3, size=shape)
         qdot = rng.normal(size=shape)
         want = builder.build_generic(q, qdot, v)
