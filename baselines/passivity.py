@@ -35,93 +35,24 @@ import numpy as np
 
 from baselines.gains import DAMPING_GAIN, Gains
 from baselines.stability import max_stable_dt, warn_if_unstable
+from formation_envs.constraints import REGISTRY
 from formation_envs.observation import ObservationLayout
 
 __all__ = ["DAMPING_GAIN", "FORCE_TERMS", "Gains", "PassivityController", "formation_force"]
 
 Array = np.ndarray
-_TINY = 1e-12
-
-
-#: ``np.sum`` without its Python-level dispatch (the same ufunc reduction, so the same bits;
-#: the force terms run many small reductions per step).
-_sum = np.add.reduce
-
-
-def _dot(a: Array, b: Array) -> Array:
-    return _sum(a * b, axis=-1, keepdims=True)
-
-
-def _unit_and_norm(x: Array) -> tuple[Array, Array]:
-    # |x| as np.linalg.norm computes it for real x and one axis: sqrt(Σ x²)
-    r = np.maximum(np.sqrt(_sum(x * x, axis=-1, keepdims=True)), _TINY)
-    return x / r, r
-
-
-def _project(s: Array, x: Array) -> Array:
-    """P_s x = x − s (sᵀx) for unit vectors s."""
-    return x - s * _dot(s, x)
+_sum = np.add.reduce  # np.sum without its Python-level dispatch (the same reduction)
 
 
 #: A type's force on the observing agent per slot: (slot fields of ``layout.unpack``, D) →
 #: (…, K, d), computed for every slot (the caller keeps the slots of that type).
 ForceTerm = Callable[[dict[str, Array], float], Array]
 
-
-def displacement_force(f: dict[str, Array], damping: float) -> Array:
-    """(r − r*) + D^f w, eqs. (uy), (uc)."""
-    return f["error"] + damping * f["w1"]
-
-
-def distance_force(f: dict[str, Array], damping: float) -> Array:
-    """r (e + D^d rᵀw), eq. (cld)."""
-    r1 = f["r1"]
-    return r1 * (f["error"][..., :1] + damping * _dot(r1, f["w1"]))
-
-
-def bearing_force(f: dict[str, Array], damping: float) -> Array:
-    """P_r/|r| (e + D^b P_r w/|r|), eq. (clb)."""
-    s1, n1 = _unit_and_norm(f["r1"])
-    return _project(s1, f["error"] + damping * _project(s1, f["w1"]) / n1) / n1
-
-
-def angle_force(f: dict[str, Array], damping: float) -> Array:
-    """∓g (e + d^a ė), eq. (cla) with the erratum's minus sign: (g_b + g_c)τ at the vertex,
-    −g_i τ at the other members."""
-    r1, w1, r2, w2 = f["r1"], f["w1"], f["r2"], f["w2"]
-    # u = vector from the vertex to this agent's "self" member, v = to the third member
-    vertex = f["is_vertex"] > 0.5
-    u_vec = np.where(vertex, r1, -r1)
-    v_vec = np.where(vertex, r2, r2 - r1)
-    du = np.where(vertex, w1, -w1)  # velocity of the u-end relative to the vertex
-    dv = np.where(vertex, w2, w2 - w1)
-    su, nu = _unit_and_norm(u_vec)
-    sv, nv = _unit_and_norm(v_vec)
-    gu = _project(su, sv) / nu
-    gv = _project(sv, su) / nv
-    edot = _dot(gu, du) + _dot(gv, dv)
-    tau = f["error"][..., :1] + damping * edot
-    return np.where(vertex, (gu + gv) * tau, -gu * tau)
-
-
-def signed_area_force(f: dict[str, Array], damping: float) -> Array:
-    """−½R(r1 − r2)(e + D^s ė), ė = ½R(r2)ᵀw1 − ½R(r1)ᵀw2 (docs/theory.md §6): the agent's
-    row of −Jᵀ(e + D^s J q̇), with r1, r2 the next two members in cyclic order."""
-    r1, r2 = f["r1"], f["r2"]
-    rot1 = np.stack([r1[..., 1], -r1[..., 0]], axis=-1)
-    rot2 = np.stack([r2[..., 1], -r2[..., 0]], axis=-1)
-    edot = 0.5 * (_dot(rot2, f["w1"]) - _dot(rot1, f["w2"]))
-    return -0.5 * (rot1 - rot2) * (f["error"][..., :1] + damping * edot)
-
-
 #: The passivity law's per-slot force of each constraint type: the observing agent's rows of
-#: −Jᵀ(e + D J q̇), from its own relative measurements (a new type adds its term here).
+#: −Jᵀ(e + D J q̇), from its own relative measurements; each type's ``passivity_force``,
+#: beside its error in its module (``formation_envs/constraints/<type>.py``).
 FORCE_TERMS: dict[str, ForceTerm] = {
-    "displacement": displacement_force,
-    "distance": distance_force,
-    "bearing": bearing_force,
-    "angle": angle_force,
-    "signed_area": signed_area_force,
+    kind: spec.group_type.passivity_force for kind, spec in REGISTRY.items()
 }
 _BUILT_IN = dict(FORCE_TERMS)  # the terms the numba kernel repeats
 

@@ -101,7 +101,7 @@ def test_where_numpy_computes(monkeypatch):
     layout3 = ObservationLayout(3, layout.max_degree, layout.n_kinds)
     formation_force(layout3, np.zeros((2, 3, layout3.size)), GAINS)
     monkeypatch.setitem(
-        passivity.FORCE_TERMS, "distance", lambda f, d: passivity.distance_force(f, d)
+        passivity.FORCE_TERMS, "distance", lambda f, d: passivity._BUILT_IN["distance"](f, d)
     )
     assert formation_force(layout, obs, GAINS).tobytes() == want.tobytes()
     assert calls == [1]

@@ -6,8 +6,8 @@ interface). The registration below fixes the canonical order of the types
 (``Formation.groups``, the observation one-hot); new types go at the end.
 
 To add a type: write ``formation_envs/constraints/<type>.py`` (a :class:`ConstraintSpec`, whose
-``damping_gain`` names its ``baselines.Gains`` field, and its :class:`ConstraintGroup`),
-register it below, and give ``baselines.passivity`` its force term (``FORCE_TERMS``).
+``damping_gain`` names its ``baselines.Gains`` field, and its :class:`ConstraintGroup` with
+its error, slot error and passivity force term) and register it below.
 
 Example (a unit triangle: distances, and the counter-clockwise signed area ½)::
 

@@ -24,6 +24,9 @@ from formation_envs.constraints.kernels import (
     norm,
     project,
     scatter_add,
+    slot_dot,
+    slot_project,
+    slot_unit_and_norm,
     unit,
 )
 
@@ -103,6 +106,26 @@ class AngleGroup(ConstraintGroup):
         jac[:, idx, self.b, :] += gb
         jac[:, idx, self.c, :] += gc
         return jac.reshape(bsz, m, n_agents * d)
+
+    @staticmethod
+    def passivity_force(f: dict[str, Array], damping: float) -> Array:
+        """The passivity law's force on the observing agent per slot (``f``: the slot fields of
+        ``ObservationLayout.unpack``): ∓g (e + d^a ė), paper eq. (cla) with the erratum's
+        minus sign: (g_b + g_c)τ at the vertex, −g_i τ at the other members."""
+        r1, w1, r2, w2 = f["r1"], f["w1"], f["r2"], f["w2"]
+        # u = vector from the vertex to this agent's "self" member, v = to the third member
+        vertex = f["is_vertex"] > 0.5
+        u_vec = np.where(vertex, r1, -r1)
+        v_vec = np.where(vertex, r2, r2 - r1)
+        du = np.where(vertex, w1, -w1)  # velocity of the u-end relative to the vertex
+        dv = np.where(vertex, w2, w2 - w1)
+        su, nu = slot_unit_and_norm(u_vec)
+        sv, nv = slot_unit_and_norm(v_vec)
+        gu = slot_project(su, sv) / nu
+        gv = slot_project(sv, su) / nv
+        edot = slot_dot(gu, du) + slot_dot(gv, dv)
+        tau = f["error"][..., :1] + damping * edot
+        return np.where(vertex, (gu + gv) * tau, -gu * tau)
 
     @staticmethod
     def slot_error(target: Array, is_vertex: Array, r1: Array, r2: Array) -> Array:

@@ -188,6 +188,13 @@ class ConstraintGroup(ABC):
     # ------------------------------------------------------------------ observation
     @staticmethod
     @abstractmethod
+    def passivity_force(f: dict[str, Array], damping: float) -> Array:
+        """The passivity law's force on the observing agent per slot, (…, K, d), from the slot
+        fields ``f`` of ``ObservationLayout.unpack`` and the type's damping D: the agent's
+        rows of −Jᵀ(e + D J q̇) from its own relative measurements (``baselines.passivity``)."""
+
+    @staticmethod
+    @abstractmethod
     def slot_error(target: Array, is_vertex: Array, r1: Array, r2: Array) -> Array:
         """The observation's error field from a member's relative measurements r1, r2
         (…, R, d) and its slot target (…, R, d): (…, R, d) for vector errors, else (…, R)

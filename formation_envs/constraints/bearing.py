@@ -13,7 +13,14 @@ import numpy as np
 
 from formation_envs.constraints.base import EdgeGroup, EdgeSpec
 from formation_envs.constraints.displacement import _numeric
-from formation_envs.constraints.kernels import TINY, norm, project, unit
+from formation_envs.constraints.kernels import (
+    TINY,
+    norm,
+    project,
+    slot_project,
+    slot_unit_and_norm,
+    unit,
+)
 
 Array = np.ndarray
 
@@ -37,6 +44,13 @@ class BearingGroup(EdgeGroup):
         r = np.maximum(norm(z), TINY)
         s = z / r[..., None]
         return (np.eye(d) - s[..., :, None] * s[..., None, :]) / r[..., None, None]
+
+    @staticmethod
+    def passivity_force(f: dict[str, Array], damping: float) -> Array:
+        """The passivity law's force on the observing agent per slot (``f``: the slot fields of
+        ``ObservationLayout.unpack``): P_r/|r| (e + D^b P_r w/|r|), paper eq. (clb)."""
+        s1, n1 = slot_unit_and_norm(f["r1"])
+        return slot_project(s1, f["error"] + damping * slot_project(s1, f["w1"]) / n1) / n1
 
     @staticmethod
     def slot_error(target: Array, is_vertex: Array, r1: Array, r2: Array) -> Array:

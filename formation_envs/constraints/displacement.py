@@ -32,6 +32,12 @@ class DisplacementGroup(EdgeGroup):
         return np.broadcast_to(np.eye(d), (bsz, e_count, d, d))
 
     @staticmethod
+    def passivity_force(f: dict[str, Array], damping: float) -> Array:
+        """The passivity law's force on the observing agent per slot (``f``: the slot fields of
+        ``ObservationLayout.unpack``): (r − r*) + D^f w, paper eqs. (uy), (uc)."""
+        return f["error"] + damping * f["w1"]
+
+    @staticmethod
     def slot_error(target: Array, is_vertex: Array, r1: Array, r2: Array) -> Array:
         """r1 − target: the measured minus the desired q_j − q_i."""
         return r1 - target

@@ -12,7 +12,7 @@ from typing import ClassVar
 import numpy as np
 
 from formation_envs.constraints.base import EdgeGroup, EdgeSpec
-from formation_envs.constraints.kernels import einsum
+from formation_envs.constraints.kernels import einsum, slot_dot
 
 Array = np.ndarray
 
@@ -31,6 +31,13 @@ class DistanceGroup(EdgeGroup):
 
     def edge_block(self, z: Array) -> Array:
         return 2.0 * z[:, :, None, :]
+
+    @staticmethod
+    def passivity_force(f: dict[str, Array], damping: float) -> Array:
+        """The passivity law's force on the observing agent per slot (``f``: the slot fields of
+        ``ObservationLayout.unpack``): r (e + D^d rᵀw), paper eq. (cld)."""
+        r1 = f["r1"]
+        return r1 * (f["error"][..., :1] + damping * slot_dot(r1, f["w1"]))
 
     @staticmethod
     def slot_error(target: Array, is_vertex: Array, r1: Array, r2: Array) -> Array:

@@ -24,6 +24,7 @@ from formation_envs.constraints.kernels import (
     format_numbers,
     gather,
     scatter_add,
+    slot_dot,
 )
 
 Array = np.ndarray
@@ -108,6 +109,18 @@ class SignedAreaGroup(ConstraintGroup):
         jac[:, idx, self.j, :] += gj
         jac[:, idx, self.k, :] += gk
         return jac.reshape(bsz, m, n_agents * d)
+
+    @staticmethod
+    def passivity_force(f: dict[str, Array], damping: float) -> Array:
+        """The passivity law's force on the observing agent per slot (``f``: the slot fields of
+        ``ObservationLayout.unpack``): −½R(r1 − r2)(e + D^s ė), ė = ½R(r2)ᵀw1 − ½R(r1)ᵀw2
+        (docs/theory.md §6), the agent's row of −Jᵀ(e + D^s J q̇), with r1, r2 the next two
+        members in cyclic order."""
+        r1, r2 = f["r1"], f["r2"]
+        rot1 = np.stack([r1[..., 1], -r1[..., 0]], axis=-1)
+        rot2 = np.stack([r2[..., 1], -r2[..., 0]], axis=-1)
+        edot = 0.5 * (slot_dot(rot2, f["w1"]) - slot_dot(rot1, f["w2"]))
+        return -0.5 * (rot1 - rot2) * (f["error"][..., :1] + damping * edot)
 
     @staticmethod
     def slot_error(target: Array, is_vertex: Array, r1: Array, r2: Array) -> Array:
