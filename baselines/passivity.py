@@ -30,156 +30,29 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, fields
 
 import numpy as np
 
-from formation_envs.constraints import KINDS
-from formation_envs.core import numba_chosen
+from baselines.gains import DAMPING_GAIN, Gains
+from baselines.stability import max_stable_dt, warn_if_unstable
+from formation_envs.constraints import REGISTRY
 from formation_envs.observation import ObservationLayout
 
+__all__ = ["DAMPING_GAIN", "FORCE_TERMS", "Gains", "PassivityController", "formation_force"]
+
 Array = np.ndarray
-_TINY = 1e-12
-
-
-@dataclass(frozen=True)
-class Gains:
-    """Controller gains; the defaults are the paper's Section 5 values (docs/theory.md §4).
-
-    Args:
-        D_t: velocity damping D^t_i = D_t · I_d of eq. (uv) (paper: diag(1, 1); for examples
-            2–5 the paper is silent and D^t = I is used, docs/paper_choices.md).
-        D_f: displacement damping D^f_j = D_f · I_d of eq. (vc) (paper: diag(1, 1)).
-        D_d: distance damping D^d_j of eq. (dcd)/(cld) (paper: 1).
-        D_b: bearing damping D^b_j = D_b · I_d of eq. (dcb)/(clb) (paper: diag(1, 1)).
-        d_a: angle damping d^a_l of eq. (dca)/(cla) (paper: 3).
-        D_s: signed-area damping D^s (docs/theory.md §6; not in the paper).
-        k_f: formation stiffness k_f multiplying the formation term −Jᵀe (1: the paper's law;
-            any k_f ≥ 0 keeps the loop passive with the energy ½ξᵀMξ + k_f·V, docs/theory.md
-            §3). Tuned values: :meth:`tuned`.
-    """
-
-    D_t: float = 1.0
-    D_f: float = 1.0
-    D_d: float = 1.0
-    D_b: float = 1.0
-    d_a: float = 3.0
-    D_s: float = 1.0
-    k_f: float = 1.0
-
-    def __post_init__(self) -> None:
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if not (isinstance(value, int | float | np.floating | np.integer)) or isinstance(
-                value, bool
-            ):
-                raise ValueError(f"gain {f.name} must be a number, got {value!r}")
-            if not (np.isfinite(value) and value >= 0):
-                raise ValueError(f"gain {f.name} must be finite and ≥ 0, got {value!r}")
-
-    def damping(self, kind: str) -> float:
-        """The formation damping of a constraint type (:data:`DAMPING_GAIN`: D^f, D^d, …)."""
-        if kind not in DAMPING_GAIN:
-            raise ValueError(f"unknown constraint type {kind!r}; expected one of {KINDS}")
-        return getattr(self, DAMPING_GAIN[kind])
-
-    @classmethod
-    def tuned(cls, task: str, conditions: str) -> Gains:
-        """The gains tuned for ``task`` under benchmark ``conditions`` (:mod:`baselines.tuned`)."""
-        from baselines.tuned import tuned_gains
-
-        return tuned_gains(task, conditions)
-
-
-#: The :class:`Gains` field holding each constraint type's formation damping D.
-DAMPING_GAIN: dict[str, str] = {
-    "displacement": "D_f",
-    "distance": "D_d",
-    "bearing": "D_b",
-    "angle": "d_a",
-    "signed_area": "D_s",
-}
-
-
-#: ``np.sum`` without its Python-level dispatch (the same ufunc reduction, so the same bits;
-#: the force terms run many small reductions per step).
-_sum = np.add.reduce
-
-
-def _dot(a: Array, b: Array) -> Array:
-    return _sum(a * b, axis=-1, keepdims=True)
-
-
-def _unit_and_norm(x: Array) -> tuple[Array, Array]:
-    # |x| as np.linalg.norm computes it for real x and one axis: sqrt(Σ x²)
-    r = np.maximum(np.sqrt(_sum(x * x, axis=-1, keepdims=True)), _TINY)
-    return x / r, r
-
-
-def _project(s: Array, x: Array) -> Array:
-    """P_s x = x − s (sᵀx) for unit vectors s."""
-    return x - s * _dot(s, x)
+_sum = np.add.reduce  # np.sum without its Python-level dispatch (the same reduction)
 
 
 #: A type's force on the observing agent per slot: (slot fields of ``layout.unpack``, D) →
 #: (…, K, d), computed for every slot (the caller keeps the slots of that type).
 ForceTerm = Callable[[dict[str, Array], float], Array]
 
-
-def displacement_force(f: dict[str, Array], damping: float) -> Array:
-    """(r − r*) + D^f w, eqs. (uy), (uc)."""
-    return f["error"] + damping * f["w1"]
-
-
-def distance_force(f: dict[str, Array], damping: float) -> Array:
-    """r (e + D^d rᵀw), eq. (cld)."""
-    r1 = f["r1"]
-    return r1 * (f["error"][..., :1] + damping * _dot(r1, f["w1"]))
-
-
-def bearing_force(f: dict[str, Array], damping: float) -> Array:
-    """P_r/|r| (e + D^b P_r w/|r|), eq. (clb)."""
-    s1, n1 = _unit_and_norm(f["r1"])
-    return _project(s1, f["error"] + damping * _project(s1, f["w1"]) / n1) / n1
-
-
-def angle_force(f: dict[str, Array], damping: float) -> Array:
-    """∓g (e + d^a ė), eq. (cla) with the erratum's minus sign: (g_b + g_c)τ at the vertex,
-    −g_i τ at the other members."""
-    r1, w1, r2, w2 = f["r1"], f["w1"], f["r2"], f["w2"]
-    # u = vector from the vertex to this agent's "self" member, v = to the third member
-    vertex = f["is_vertex"] > 0.5
-    u_vec = np.where(vertex, r1, -r1)
-    v_vec = np.where(vertex, r2, r2 - r1)
-    du = np.where(vertex, w1, -w1)  # velocity of the u-end relative to the vertex
-    dv = np.where(vertex, w2, w2 - w1)
-    su, nu = _unit_and_norm(u_vec)
-    sv, nv = _unit_and_norm(v_vec)
-    gu = _project(su, sv) / nu
-    gv = _project(sv, su) / nv
-    edot = _dot(gu, du) + _dot(gv, dv)
-    tau = f["error"][..., :1] + damping * edot
-    return np.where(vertex, (gu + gv) * tau, -gu * tau)
-
-
-def signed_area_force(f: dict[str, Array], damping: float) -> Array:
-    """−½R(r1 − r2)(e + D^s ė), ė = ½R(r2)ᵀw1 − ½R(r1)ᵀw2 (docs/theory.md §6): the agent's
-    row of −Jᵀ(e + D^s J q̇), with r1, r2 the next two members in cyclic order."""
-    r1, r2 = f["r1"], f["r2"]
-    rot1 = np.stack([r1[..., 1], -r1[..., 0]], axis=-1)
-    rot2 = np.stack([r2[..., 1], -r2[..., 0]], axis=-1)
-    edot = 0.5 * (_dot(rot2, f["w1"]) - _dot(rot1, f["w2"]))
-    return -0.5 * (rot1 - rot2) * (f["error"][..., :1] + damping * edot)
-
-
 #: The passivity law's per-slot force of each constraint type: the observing agent's rows of
-#: −Jᵀ(e + D J q̇), from its own relative measurements (a new type adds its term here).
+#: −Jᵀ(e + D J q̇), from its own relative measurements; each type's ``passivity_force``,
+#: beside its error in its module (``formation_envs/constraints/<type>.py``).
 FORCE_TERMS: dict[str, ForceTerm] = {
-    "displacement": displacement_force,
-    "distance": distance_force,
-    "bearing": bearing_force,
-    "angle": angle_force,
-    "signed_area": signed_area_force,
+    kind: spec.group_type.passivity_force for kind, spec in REGISTRY.items()
 }
 _BUILT_IN = dict(FORCE_TERMS)  # the terms the numba kernel repeats
 
@@ -223,18 +96,13 @@ def formation_force(layout: ObservationLayout, obs: Array, gains: Gains) -> Arra
 
 def _kernel_tables(layout: ObservationLayout, gains: Gains) -> tuple[Array, ...] | None:
     """The numba kernel's tables (:mod:`baselines.passivity_numba`, the same numbers), or None
-    where numpy computes u^f: numba not chosen (:func:`~formation_envs.core.numba_chosen`), a
-    3-D layout, or a type whose term is not the built-in one."""
+    where numpy computes u^f: a 3-D layout, or a type whose term is not the built-in one."""
     return _cached_tables(layout, gains) if _kernel_applies(layout) else None
 
 
 def _kernel_applies(layout: ObservationLayout) -> bool:
     """Whether the numba kernel computes u^f for ``layout`` (:func:`_kernel_tables`)."""
-    return (
-        layout.dim == 2
-        and all(FORCE_TERMS.get(k) is _BUILT_IN.get(k) for k in layout.kinds)
-        and numba_chosen()
-    )
+    return layout.dim == 2 and all(FORCE_TERMS.get(k) is _BUILT_IN.get(k) for k in layout.kinds)
 
 
 @functools.lru_cache(maxsize=32)
@@ -373,7 +241,6 @@ class PassivityController:
         #: (low, high) per agent (N, d): the action spaces (clipped to when ``clip``)
         self.action_bounds: tuple[Array, Array] = bounds
         self.bounds: tuple[Array, Array] | None = bounds if self.clip else None
-        from baselines.stability import warn_if_unstable  # imports this module: import here
 
         self._config = cfg
         #: 1/max_force when the env takes normalised actions a = u / max_force, else None
@@ -385,8 +252,6 @@ class PassivityController:
     def max_stable_dt(self) -> float:
         """The largest stable control period of this controller on its env's nominal plant
         (:func:`baselines.stability.max_stable_dt`)."""
-        from baselines.stability import max_stable_dt
-
         return max_stable_dt(self._config, self.gains)
 
     def batch(self, obs: Array, friction: Array | None = None) -> Array:

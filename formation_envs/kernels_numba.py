@@ -24,22 +24,25 @@ from functools import cached_property
 
 import numba
 import numpy as np
-from numba import njit, prange
+from numba import prange
 
-from formation_envs.constraints import TINY, EdgeGroup
+from formation_envs.constraints import KINDS, TINY, EdgeGroup
 from formation_envs.formation import Formation
+from formation_envs.jit import njit
 from formation_envs.observation import ObservationBuilder
 
 Array = np.ndarray
 
-#: Constraint types the kernels implement, and their codes in the plan tables.
+#: The constraint types the kernels implement, each coded by its registry position (the
+#: registry is the one source of the order and the codes).
 KIND_CODES: dict[str, int] = {
-    "displacement": 0,
-    "distance": 1,
-    "bearing": 2,
-    "angle": 3,
-    "signed_area": 4,
+    kind: KINDS.index(kind)
+    for kind in ("displacement", "distance", "bearing", "angle", "signed_area")
 }
+#: The codes the kernels branch on (compile-time constants).
+DISPLACEMENT, DISTANCE, BEARING, ANGLE, SIGNED_AREA = (
+    KIND_CODES[k] for k in ("displacement", "distance", "bearing", "angle", "signed_area")
+)
 #: From this many copies on the kernel runs over the copies on ``threads`` threads (below, the
 #: serial kernel: a parallel launch costs more than it saves). On the idle 2-core machine two
 #: threads were 0.89x one thread at 32 copies and 1.08-1.47x from 1024 to 8192 (docs/benchmark.md,
@@ -240,7 +243,7 @@ def _gather_tables(
 
 
 # ------------------------------------------------------------------------------ kernels
-@njit(cache=True)
+@njit
 def zoh_step(q, qdot, force, decay, phi1, phi2, mass, unit_mass, q_out, qdot_out) -> bool:
     """The exact ZOH step of :func:`~formation_envs.dynamics.zoh_apply`, the same arithmetic:
     a = u/m (a = u when ``unit_mass``), q⁺ = (φ₁ q̇ + q) + φ₂ a, q̇⁺ = φ₁ a + e^{−a dt} q̇,
@@ -260,7 +263,7 @@ def zoh_step(q, qdot, force, decay, phi1, phi2, mass, unit_mass, q_out, qdot_out
     return not bad
 
 
-@njit(cache=True, inline="always")
+@njit(inline="always")
 def _block(a: Array, lo: int, n: int) -> float:
     """Σ a[lo:lo+n] for n ≤ 128 in numpy's order: left to right below 8 numbers, else 8
     accumulators, combined pairwise, then the rest left to right."""
@@ -290,7 +293,7 @@ def _block(a: Array, lo: int, n: int) -> float:
     return res
 
 
-@njit(cache=True, inline="always")
+@njit(inline="always")
 def _pairwise(a: Array, lo: int, n: int) -> float:
     """Σ a[lo:lo+n] in numpy's order (``np.add.reduce``'s pairwise summation): blocks of up to
     128 numbers (:func:`_block`), above that the sum of the two halves (the first a multiple
@@ -330,7 +333,7 @@ def _pairwise(a: Array, lo: int, n: int) -> float:
             return val
 
 
-@njit(cache=True)
+@njit
 def _sq(x0: float, x1: float, x2: float, d: int) -> float:
     """|x|² as numpy's ``einsum('…i,…i')`` sums it (3-D: its two lanes, (x₀² + x₂²) + x₁²)."""
     if d == 2:
@@ -338,7 +341,7 @@ def _sq(x0: float, x1: float, x2: float, d: int) -> float:
     return (x0 * x0 + x2 * x2) + x1 * x1
 
 
-@njit(cache=True)
+@njit
 def _sq_seq(x0: float, x1: float, x2: float, d: int) -> float:
     """|x|² as ``np.add.reduce`` over the last axis sums it (left to right)."""
     if d == 2:
@@ -346,7 +349,7 @@ def _sq_seq(x0: float, x1: float, x2: float, d: int) -> float:
     return (x0 * x0 + x1 * x1) + x2 * x2
 
 
-@njit(cache=True, inline="always")
+@njit(inline="always")
 def floor_tiny(x: float) -> float:
     """``np.maximum(x, TINY)``: NaN stays NaN."""
     if x != x or x >= TINY:
@@ -354,7 +357,7 @@ def floor_tiny(x: float) -> float:
     return TINY
 
 
-@njit(cache=True, inline="always")
+@njit(inline="always")
 def pair_distance(q, b: int, i: int, j: int, d: int) -> float:
     """|q_j − q_i| of copy b, as ``np.sqrt(einsum)`` of the difference gives it."""
     return np.sqrt(
@@ -367,7 +370,7 @@ def pair_distance(q, b: int, i: int, j: int, d: int) -> float:
     )
 
 
-@njit(cache=True)
+@njit
 def _max(a: float, b: float) -> float:
     """``np.maximum``: NaN if either is NaN."""
     if a != a or b != b:
@@ -375,7 +378,7 @@ def _max(a: float, b: float) -> float:
     return a if a >= b else b
 
 
-@njit(cache=True)
+@njit
 def _min(a: float, b: float) -> float:
     """``np.minimum``: NaN if either is NaN."""
     if a != a or b != b:
@@ -383,7 +386,7 @@ def _min(a: float, b: float) -> float:
     return a if a <= b else b
 
 
-@njit(cache=True)
+@njit
 def _copies(
     lo,
     hi,
@@ -448,19 +451,19 @@ def _copies(
         first = True
         for g in range(groups.shape[0]):
             code, first_m, cnt = groups[g, 0], groups[g, 1], groups[g, 2]
-            vector = code == 0 or code == 2
+            vector = code == DISPLACEMENT or code == BEARING
             for m in range(first_m, first_m + cnt):
                 a, h, c = cons[m, 1], cons[m, 2], cons[m, 3]
-                if code <= 2:  # edge z = q_head − q_tail
+                if code == DISPLACEMENT or code == DISTANCE or code == BEARING:  # edge z
                     z0 = q[b, h, 0] - q[b, a, 0]
                     z1 = q[b, h, 1] - q[b, a, 1]
                     z2 = q[b, h, 2] - q[b, a, 2] if d == 3 else 0.0
-                    if code == 0:
+                    if code == DISPLACEMENT:
                         err[m, 0] = z0 - ctarget[m, 0]
                         err[m, 1] = z1 - ctarget[m, 1]
                         if d == 3:
                             err[m, 2] = z2 - ctarget[m, 2]
-                    elif code == 1:
+                    elif code == DISTANCE:
                         err[m, 0] = _sq(z0, z1, z2, d) - ctarget[m, 0]
                     else:
                         r = max(np.sqrt(_sq(z0, z1, z2, d)), TINY)
@@ -468,7 +471,7 @@ def _copies(
                         err[m, 1] = z1 / r - ctarget[m, 1]
                         if d == 3:
                             err[m, 2] = z2 / r - ctarget[m, 2]
-                elif code == 3:  # angle at a between h (= b) and c, 2-D
+                elif code == ANGLE:  # angle at a between h (= b) and c, 2-D
                     u0, u1 = q[b, h, 0] - q[b, a, 0], q[b, h, 1] - q[b, a, 1]
                     w0, w1 = q[b, c, 0] - q[b, a, 0], q[b, c, 1] - q[b, a, 1]
                     ru = max(np.sqrt(u0 * u0 + u1 * u1), TINY)
@@ -545,7 +548,7 @@ def _copies(
             a, o1, o2 = rows[r, 2], rows[r, 3], rows[r, 4]
             r10, r11 = q[b, o1, 0] - q[b, a, 0], q[b, o1, 1] - q[b, a, 1]
             r20, r21 = q[b, o2, 0] - q[b, a, 0], q[b, o2, 1] - q[b, a, 1]
-            if rows[r, 1] == 3:  # angle from a member: cos ∠(va, vb) − cos θ*
+            if rows[r, 1] == ANGLE:  # angle from a member: cos ∠(va, vb) − cos θ*
                 if rvertex[r]:
                     a0, a1, b0, b1 = r10, r11, r20, r21
                 else:
@@ -578,7 +581,7 @@ def _copies(
         finite[b] = not bad
 
 
-@njit(cache=True)
+@njit
 def _measure_serial(
     q,
     qdot,
@@ -637,7 +640,7 @@ def _measure_serial(
     )
 
 
-@njit(cache=True, parallel=True)
+@njit(parallel=True)
 def _measure_parallel(
     chunks,
     q,

@@ -45,8 +45,9 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from formation_envs import cost_shares_numba
 from formation_envs.config import EnvConfig, make_config
-from formation_envs.cost_shares import CostShares, agent_rewards, check_local_weight
+from formation_envs.cost_shares import CostShares, check_local_weight
 from formation_envs.engine import (
     RESET_OPTIONS,
     Engine,
@@ -102,7 +103,6 @@ class _BatchedTask:
         env_kwargs: dict[str, Any],
         render_modes: Sequence[str] = (),
         threads: int | None = None,
-        backend: str | None = None,
     ) -> None:
         mode = env_kwargs.pop("render_mode", None)
         if mode is not None and mode not in render_modes:
@@ -115,7 +115,7 @@ class _BatchedTask:
         self.task = task
         self.num_copies = _check_num_copies(num_copies)
         self.config: EnvConfig = make_config(task, **env_kwargs)
-        self.engine = Engine(self.config, self.num_copies, threads=threads, backend=backend)
+        self.engine = Engine(self.config, self.num_copies, threads=threads)
         self.layout: ObservationLayout = self.config.layout
         self.n_agents = self.config.n_agents
         self.possible_agents = [f"agent_{i}" for i in range(self.n_agents)]
@@ -224,11 +224,8 @@ class _SharedPolicyVecEnv(_BatchedTask):
             The old keyword ``num_envs=`` still means B, with a ``DeprecationWarning``.
         seed: an integer in [0, 2**32) (:mod:`formation_envs.seeding`); copy c is seeded with
             (``seed + c``) mod 2**32 at the first :meth:`reset`.
-        threads: threads of the engine's fused pass for large batches (default: the cores
-            available; ``$FORMATION_ENVS_THREADS``); results do not depend on it.
-        backend: the engine's fused pass, ``"numpy"``, ``"numba"`` or ``"auto"`` (default
-            ``$FORMATION_ENVS_BACKEND``, else ``"auto"``; :class:`~formation_envs.engine.Engine`);
-            results do not depend on it.
+        threads: threads of the engine's fused pass for large batches (default numba's,
+            ``$NUMBA_NUM_THREADS``); results do not depend on it.
         local_reward: β ∈ [0, 1]; with β > 0 each agent's reward mixes in its own share of the
             copy's per-step cost (:mod:`formation_envs.cost_shares`; the agents' rewards still
             average to the shared reward, and ``"episode"`` returns stay the formation's).
@@ -244,7 +241,6 @@ class _SharedPolicyVecEnv(_BatchedTask):
         *,
         num_envs: int | None = None,
         threads: int | None = None,
-        backend: str | None = None,
         local_reward: float = 0.0,
         **env_kwargs: Any,
     ) -> None:
@@ -255,7 +251,6 @@ class _SharedPolicyVecEnv(_BatchedTask):
             env_kwargs,
             ("rgb_array",),
             threads,
-            backend,
         )
         cfg, n = self.config, self.n_agents
         obs_space = spaces.Box(-np.inf, np.inf, (self.layout.size,), np.float32)
@@ -370,25 +365,11 @@ class _SharedPolicyVecEnv(_BatchedTask):
         eng, sim = self.engine, self.engine.sim
         with np.errstate(invalid="ignore", over="ignore"):
             step_reward = -self.config.dt * res.costs
-        if sim.backend == "numba":  # the same numbers in one compiled pass
-            from formation_envs import cost_shares_numba
-
-            return cost_shares_numba.agent_rewards(
-                sim.qdot, sim.target_velocity, sim.masses, eng.applied_force,
-                self._shares.energy_shares(sim.q, sim.constraint_errors()),
-                self._shares.effort_weight, res.rewards, step_reward, self.local_reward,
-            ).reshape(-1)  # fmt: skip
-        terms = self._shares.terms(
-            sim.q,
-            sim.qdot,
-            sim.masses,
-            sim.target_velocity,
-            eng.applied_force,
-            sim.constraint_errors(),  # shared with the failure-aware infos of this state
-        )
-        with np.errstate(invalid="ignore", over="ignore"):
-            per_agent = agent_rewards(res.rewards, step_reward, terms, self.local_reward)
-        return per_agent.reshape(-1)
+        return cost_shares_numba.agent_rewards(
+            sim.qdot, sim.target_velocity, sim.masses, eng.applied_force,
+            self._shares.energy_shares(sim.q, sim.constraint_errors()),
+            self._shares.effort_weight, res.rewards, step_reward, self.local_reward,
+        ).reshape(-1)  # fmt: skip
 
     def _info_dicts(self, info: dict[str, Array]) -> list[dict[str, Any]]:
         """Per sub-environment info dicts: copy c's engine infos for each of its agents."""
@@ -493,10 +474,8 @@ class FormationVectorEnv(_BatchedTask, VectorEnv):
         ``AutoresetMode`` or its value (``"SameStep"`` …);
         max_episode_steps: gymnasium's name of ``max_steps`` (``gym.make_vec`` passes the
         registered one unless you give it); threads: threads of the engine's fused pass for
-        large batches (default: the cores available; ``$FORMATION_ENVS_THREADS``), results do
-        not depend on it; backend: ``"numpy"``, ``"numba"`` or ``"auto"`` (default
-        ``$FORMATION_ENVS_BACKEND``, else ``"auto"``; :class:`~formation_envs.engine.Engine`),
-        results do not depend on it; **env_kwargs: the task's arguments.
+        large batches (default numba's, ``$NUMBA_NUM_THREADS``), results do not depend on it;
+        **env_kwargs: the task's arguments.
     """
 
     metadata: dict[str, Any] = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
@@ -510,7 +489,6 @@ class FormationVectorEnv(_BatchedTask, VectorEnv):
         max_episode_steps: int | None = None,
         *,
         threads: int | None = None,
-        backend: str | None = None,
         **env_kwargs: Any,
     ) -> None:
         try:
@@ -530,7 +508,7 @@ class FormationVectorEnv(_BatchedTask, VectorEnv):
                 )
             env_kwargs["max_steps"] = max_episode_steps
             env_kwargs.pop("max_cycles", None)
-        self._setup(task, num_envs, env_kwargs, threads=threads, backend=backend)
+        self._setup(task, num_envs, env_kwargs, threads=threads)
         self.num_envs = self.num_copies
         cfg, n = self.config, self.n_agents
         self.single_observation_space = spaces.Box(
@@ -678,33 +656,6 @@ class FormationVectorEnv(_BatchedTask, VectorEnv):
         return out
 
 
-def _shared_policy_class() -> type:
-    """``SharedPolicyVecEnv``: :class:`_SharedPolicyVecEnv` on SB3's ``VecEnv``, built on first
-    use so that importing this module does not import stable-baselines3 (and torch)."""
-    cls = globals().get("SharedPolicyVecEnv")
-    if cls is not None:
-        return cls
-    try:
-        from stable_baselines3.common.vec_env.base_vec_env import VecEnv
-    except ImportError as exc:  # pragma: no cover - exercised only without the extra
-        raise ImportError(
-            "SharedPolicyVecEnv needs stable-baselines3: pip install 'formation-envs[rl]'"
-        ) from exc
-    cls = type(
-        "SharedPolicyVecEnv",
-        (_SharedPolicyVecEnv, VecEnv),
-        {"__doc__": _SharedPolicyVecEnv.__doc__, "__module__": __name__},
-    )
-    globals()["SharedPolicyVecEnv"] = cls  # later look-ups skip __getattr__
-    return cls
-
-
-def __getattr__(name: str) -> Any:
-    if name == "SharedPolicyVecEnv":
-        return _shared_policy_class()
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
 def make_vector_env(
     task: str,
     num_copies: int | None = None,
@@ -719,5 +670,7 @@ def make_vector_env(
     :class:`SharedPolicyVecEnv`. ``num_envs=`` is the deprecated name of ``num_copies``."""
     b = _resolve_num_copies(num_copies, num_envs)
     if shared_policy:
-        return __getattr__("SharedPolicyVecEnv")(task, b, seed=seed, **env_kwargs)
+        from formation_envs.sb3 import SharedPolicyVecEnv  # imports stable-baselines3
+
+        return SharedPolicyVecEnv(task, b, seed=seed, **env_kwargs)
     return FormationVectorEnv(task, b, seed=seed, **env_kwargs)

@@ -19,7 +19,8 @@ from formation_envs.errors import (
     ResetNeededError,
 )
 from formation_envs.gym_env import FormationGymEnv
-from formation_envs.vector import FormationVectorEnv, SharedPolicyVecEnv
+from formation_envs.sb3 import SharedPolicyVecEnv
+from formation_envs.vector import FormationVectorEnv
 
 PAPER_START = np.array([[1.0, 1.0], [2.0, 1.0], [2.0, 2.0], [3.0, 2.0]])
 
@@ -83,11 +84,8 @@ def test_engine_reset_backstop_names_the_reset_option(monkeypatch):
     eng = Engine(make_config("displacement"), 1)
     monkeypatch.setattr("formation_envs.config.MAX_MAGNITUDE", np.inf)
     far = PAPER_START * 1e39  # finite float64; relative positions beyond float32
-    with (
-        pytest.warns(RuntimeWarning, match="overflow"),
-        pytest.raises(ConfigError, match="reset option initial_positions"),
-    ):
-        eng.reset(initial_positions=far)
+    with pytest.raises(ConfigError, match="reset option initial_positions"):
+        eng.reset(initial_positions=far)  # compiled: no numpy overflow warning on the way
     with pytest.raises(ResetNeededError):  # a refused start is no episode
         eng.step(np.zeros((1, 4, 2)))
 

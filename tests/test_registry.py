@@ -157,8 +157,9 @@ def test_normalized_actions_pass_every_checker_on_every_form(task_name, task_mod
     import gymnasium as gym
     import numpy as np
 
+    from formation_envs.sb3 import SharedPolicyVecEnv
     from formation_envs.testing import check_formation_env
-    from formation_envs.vector import FormationVectorEnv, SharedPolicyVecEnv
+    from formation_envs.vector import FormationVectorEnv
 
     kwargs = {"normalize_actions": True, "max_steps": 6}
     check_formation_env(lambda: task_module.parallel_env(**kwargs), steps=8, physics=False)

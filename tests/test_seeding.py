@@ -24,7 +24,7 @@ GOOD = [0, 3, np.int64(3), np.uint32(3), np.int8(3), TOP, np.uint64(TOP)]
 
 
 def _shared_policy(seed):
-    from formation_envs.vector import SharedPolicyVecEnv
+    from formation_envs.sb3 import SharedPolicyVecEnv
 
     return SharedPolicyVecEnv("distance", 2, seed=seed)
 

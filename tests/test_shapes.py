@@ -117,7 +117,7 @@ def test_paper_baseline_converges_on_the_n_agents_formation(task, dim):
 def test_n_agents_reaches_every_env_form():
     import gymnasium as gym
 
-    from formation_envs.vector import SharedPolicyVecEnv
+    from formation_envs.sb3 import SharedPolicyVecEnv
 
     n, d = 7, 3
     gym_env = gym.make("formation_envs/Distance-v0", n_agents=n, dim=d)

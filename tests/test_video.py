@@ -36,7 +36,7 @@ def test_sb3_vec_video_recorder_writes_a_file(tmp_path):
     pytest.importorskip("stable_baselines3")
     from stable_baselines3.common.vec_env import VecVideoRecorder
 
-    from formation_envs.vector import SharedPolicyVecEnv
+    from formation_envs.sb3 import SharedPolicyVecEnv
 
     venv = SharedPolicyVecEnv("bearing", 2, seed=0, render_mode="rgb_array", max_steps=20)
     venv = VecVideoRecorder(

@@ -50,6 +50,7 @@ class ConstraintSpec(ABC):
         energy_weight: w with energy = w |e|² per constraint (the energy term of H).
         vector_error: the error is a d-vector (else a scalar).
         symbol: the constraint's symbol in figure labels (``d`` for d_1 …).
+        damping_gain: the ``baselines.Gains`` field of its formation damping (``"D_d"`` …).
         dims: the dimensions d the type supports.
     """
 
@@ -63,6 +64,7 @@ class ConstraintSpec(ABC):
     length_power: ClassVar[int] = 0
     vector_error: ClassVar[bool] = False
     symbol: ClassVar[str]
+    damping_gain: ClassVar[str]
     dims: ClassVar[tuple[int, ...]] = (2, 3)
     group_type: ClassVar[type[ConstraintGroup]]
     target: Any
@@ -184,6 +186,13 @@ class ConstraintGroup(ABC):
         """∂e/∂q as a dense matrix (B, rows, N·d)."""
 
     # ------------------------------------------------------------------ observation
+    @staticmethod
+    @abstractmethod
+    def passivity_force(f: dict[str, Array], damping: float) -> Array:
+        """The passivity law's force on the observing agent per slot, (…, K, d), from the slot
+        fields ``f`` of ``ObservationLayout.unpack`` and the type's damping D: the agent's
+        rows of −Jᵀ(e + D J q̇) from its own relative measurements (``baselines.passivity``)."""
+
     @staticmethod
     @abstractmethod
     def slot_error(target: Array, is_vertex: Array, r1: Array, r2: Array) -> Array:

@@ -12,7 +12,7 @@ from typing import ClassVar
 import numpy as np
 
 from formation_envs.constraints.base import EdgeGroup, EdgeSpec
-from formation_envs.constraints.kernels import einsum
+from formation_envs.constraints.kernels import einsum, slot_dot
 
 Array = np.ndarray
 
@@ -33,6 +33,13 @@ class DistanceGroup(EdgeGroup):
         return 2.0 * z[:, :, None, :]
 
     @staticmethod
+    def passivity_force(f: dict[str, Array], damping: float) -> Array:
+        """The passivity law's force on the observing agent per slot (``f``: the slot fields of
+        ``ObservationLayout.unpack``): r (e + D^d rᵀw), paper eq. (cld)."""
+        r1 = f["r1"]
+        return r1 * (f["error"][..., :1] + damping * slot_dot(r1, f["w1"]))
+
+    @staticmethod
     def slot_error(target: Array, is_vertex: Array, r1: Array, r2: Array) -> Array:
         """|r1|² − d*² (the field is (e, 0, …); the target field is (d*, 0, …))."""
         return np.sum(r1**2, axis=-1) - target[..., 0] ** 2
@@ -51,6 +58,7 @@ class Distance(EdgeSpec):
     length_power: ClassVar[int] = 2
     energy_weight: ClassVar[float] = 0.25
     symbol: ClassVar[str] = "d"
+    damping_gain: ClassVar[str] = "D_d"
     head_sign: ClassVar[float] = 1.0  # |z|² is the same from both ends
     group_type: ClassVar[type] = DistanceGroup
 
