@@ -19,19 +19,17 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from baselines import tuned
+from formation_envs.tasks import TASKS
+from formation_rl.config import EVAL_SEED
 
-from baselines import tuned  # noqa: E402
-from formation_envs.tasks import TASKS  # noqa: E402
-from formation_rl.config import EVAL_SEED  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 CONDITIONS = ["nominal", "hard"]
 #: The benchmark's evaluation episodes (scripts/rl_benchmark.py's BENCHMARK_EPISODES).
