@@ -4,10 +4,8 @@ Modules (each one job): :mod:`~formation_rl.action_maps` (unit action → force)
 :mod:`~formation_rl.baseline` (the passivity baseline u^base for an env config),
 :mod:`~formation_rl.tank` (the energy tanks of ``mode="passive"``),
 :mod:`~formation_rl.wrappers` (the three env forms), :mod:`~formation_rl.algorithms` (the
-algorithm registry), :mod:`~formation_rl.ppo` (``FastPPO``: SB3's PPO, leaner collection),
-:mod:`~formation_rl.normalize` (``FastVecNormalize``: SB3's VecNormalize, leaner step; its
-optional numba kernels in :mod:`~formation_rl.normalize_numba`),
-:mod:`~formation_rl.config` (``TrainConfig``), :mod:`~formation_rl.runs` (the run directory),
+algorithm registry: stable-baselines3's own classes), :mod:`~formation_rl.config`
+(``TrainConfig``), :mod:`~formation_rl.runs` (the run directory),
 :mod:`~formation_rl.curves` (learning-curve logs and plot), :mod:`~formation_rl.evaluation`
 (training's evaluations), :mod:`~formation_rl.policy` (a saved run as a policy),
 :mod:`~formation_rl.stagger` (staggered episode starts), :mod:`~formation_rl.trainer` (one

@@ -42,7 +42,6 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
-from formation_envs.core import numba_chosen
 from formation_rl.tank import DEFAULT_CAPACITY, DEFAULT_INITIAL, EnergyTanks, check_tank
 
 Array = np.ndarray
@@ -193,16 +192,8 @@ def compose_force(
     """The commanded force (..., N, d) from the baseline force and the unit action (batched).
 
     Passive mode also needs the agents' ``tanks`` (debited here) and their observed velocity
-    errors ``xi`` (B, N, d). With numba (:func:`~formation_envs.core.numba_chosen`) the
-    residual mode is one compiled pass (:mod:`formation_rl.action_maps_numba`, the same numbers).
+    errors ``xi`` (B, N, d).
     """
-    if amap.mode == "residual" and numba_chosen():
-        from formation_rl import action_maps_numba as kernel
-
-        if kernel.applies(base, action):
-            force = kernel.residual_force(base, action, amap.scale, amap.bound)
-            if force is not None:  # else check_unit_action names the invalid entry
-                return force
     a = check_unit_action(action)
     if amap.mode == "pure":
         return amap.scale * a

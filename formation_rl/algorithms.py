@@ -49,8 +49,6 @@ class Algorithm:
         off_policy: has a replay buffer (saved with checkpoints, capped at the budget).
         fill_defaults: resolves ``None`` defaults from (hp, steps per sub-env and rollout,
             transitions per step, budget in transitions).
-        subclass: ``"module:Class"`` of a drop-in subclass of the SB3 class that trains and
-            loads instead (same hyperparameters, same model files; :mod:`formation_rl.ppo`).
     """
 
     sb3_class: str
@@ -58,7 +56,6 @@ class Algorithm:
     policy_kwargs: dict[str, Any]
     off_policy: bool
     fill_defaults: Callable[[dict[str, Any], int, int, int], None] | None = field(default=None)
-    subclass: str | None = None
 
     @property
     def hp_keys(self) -> list[str]:
@@ -94,7 +91,6 @@ ALGORITHMS: dict[str, Algorithm] = {
         policy_kwargs={"net_arch": NET_ARCH, "log_std_init": -1.0},
         off_policy=False,
         fill_defaults=_rollout_defaults,
-        subclass="formation_rl.ppo:FastPPO",  # SB3's PPO, leaner rollout collection
     ),
     "sac": Algorithm(
         sb3_class="SAC",
@@ -208,17 +204,14 @@ def check_hparams(algo: str, hparams: dict[str, Any]) -> None:
 
 
 def algo_class(name: str):
-    """The class that trains and loads registry entry ``name``: its ``subclass`` if it has
-    one, else the stable-baselines3 class."""
-    entry = get_algorithm(name)
-    if entry.subclass is not None:
-        import importlib
+    """The stable-baselines3 class that trains and loads registry entry ``name``.
 
-        module, cls = entry.subclass.split(":")
-        return getattr(importlib.import_module(module), cls)
+    Its ``load`` reads every model.zip of the algorithm, a subclass's too: SB3 records no
+    algorithm class there, and a data key the class does not know (a subclass's constructor
+    option) becomes an unused attribute."""
     import stable_baselines3
 
-    return getattr(stable_baselines3, entry.sb3_class)
+    return getattr(stable_baselines3, get_algorithm(name).sb3_class)
 
 
 def resolve_hparams(

@@ -104,15 +104,14 @@ def action_map_of(venv):
     return wrapper.action_map, wrapper.controller
 
 
-def make_train_env(cfg: TrainConfig, normalizer: type | None = None):
-    """VecNormalize(action map(env)) (module docstring), as
-    :class:`~formation_rl.normalize.FastVecNormalize` (SB3's numbers and saved file) unless
-    ``normalizer`` names another VecNormalize class (benchmarks pass SB3's own)."""
-    from formation_rl.normalize import FastVecNormalize
+def make_train_env(cfg: TrainConfig):
+    """SB3's ``VecNormalize`` (action map(env)) (module docstring), with the algorithm's
+    discount γ for the return R and the run's reward clip."""
+    from stable_baselines3.common.vec_env import VecNormalize
 
     gamma = {**get_algorithm(cfg.algo).defaults, **cfg.hparams}["gamma"]
     clip = REWARD_CLIP if cfg.reward_clip is None else float(cfg.reward_clip)
-    return (normalizer or FastVecNormalize)(
+    return VecNormalize(
         make_base_env(cfg), norm_obs=True, norm_reward=True, gamma=gamma, clip_reward=clip
     )
 
@@ -337,7 +336,7 @@ class Trainer:
 
     def resume(self) -> None:
         """Continue from the newest checkpoint (checked by :func:`validate_run`)."""
-        from formation_rl.normalize import FastVecNormalize
+        from stable_baselines3.common.vec_env import VecNormalize
 
         ckpt = runs.latest_checkpoint(self.out)
         if ckpt is None:
@@ -356,7 +355,7 @@ class Trainer:
             )
         self.last_checkpoint = steps
         curves.truncate_curves(self.out, steps)
-        self.venv = FastVecNormalize.load(str(ckpt / runs.VECNORM_FILE), make_base_env(self.cfg))
+        self.venv = VecNormalize.load(str(ckpt / runs.VECNORM_FILE), make_base_env(self.cfg))
         self.venv.training = True
         self.model = algo_class(self.cfg.algo).load(
             str(ckpt / runs.MODEL_FILE), env=self.venv, device="cpu"

@@ -16,13 +16,14 @@ Measured in one run of this script, on this machine:
 
 Phases: setup (building the env and the model, once), warm-up (the staggered starts' episode
 of baseline steps at the first reset, once), env step (``SharedPolicyVecEnv.step_wait``/
-``reset``), baseline (``PassivityController.batch`` during training), policy forward
-(``formation_rl.ppo.act``, ``policy.forward`` and ``predict_values`` during collection),
-normalisation (``VecNormalize``'s own share of its ``step_wait``/``reset``), buffer
-(``RolloutBuffer.add`` and ``compute_returns_and_advantage``), update (``PPO.train``),
+``reset``), baseline (``PassivityController.batch`` during training), action map
+(``ResidualVecEnv``'s own share of its ``step_async``/``step_wait``: the residual force and the
+learner's observation), policy forward (``policy.forward`` and ``predict_values`` during
+collection), normalisation (``VecNormalize``'s own share of its ``step_wait``/``reset``),
+buffer (``RolloutBuffer.add`` and ``compute_returns_and_advantage``), update (``PPO.train``),
 evaluation (curve points, the env fingerprint, the final comparison), checkpoints, plots, and
-"other" (the rest: the collection loop's own lines, the action map, callbacks, ``run.json``).
-Collection is env step, baseline, policy forward, normalisation, buffer and other.
+"other" (the rest: SB3's collection loop's own lines, callbacks, ``run.json``). Collection is
+env step, baseline, action map, policy forward, normalisation, buffer and other.
 
 Run:  python scripts/train_benchmark.py [--timesteps 256000] [--n-envs B] [--hp KEY=VALUE]
 """
@@ -45,6 +46,7 @@ PHASES = (
     "warm-up",
     "env step",
     "baseline",
+    "action map",
     "policy forward",
     "normalisation",
     "buffer",
@@ -54,7 +56,15 @@ PHASES = (
     "plots",
     "other",
 )
-COLLECTION = ("env step", "baseline", "policy forward", "normalisation", "buffer", "other")
+COLLECTION = (
+    "env step",
+    "baseline",
+    "action map",
+    "policy forward",
+    "normalisation",
+    "buffer",
+    "other",
+)
 
 
 class PhaseTimer:
@@ -106,26 +116,23 @@ def instrument(timer: PhaseTimer) -> None:
 
     from baselines.passivity import PassivityController
     from formation_envs.vector import SharedPolicyVecEnv
-    from formation_rl import curves, ppo, runs, trainer
-    from formation_rl.normalize import FastVecNormalize
+    from formation_rl import curves, runs, trainer
     from formation_rl.stagger import StaggeredStarts
+    from formation_rl.wrappers import ResidualVecEnv
 
     timer.wrap(trainer, "make_train_env", "setup", absorb=True)
     timer.wrap(trainer, "make_model", "setup", absorb=True)
     timer.wrap(StaggeredStarts, "reset", "warm-up", absorb=True)
     timer.wrap(VecNormalize, "step_wait", "normalisation")
-    timer.wrap(FastVecNormalize, "step_wait", "normalisation")  # train.py's (SB3's numbers)
     timer.wrap(VecNormalize, "reset", "normalisation")
     timer.wrap(SharedPolicyVecEnv, "step_wait", "env step")
     timer.wrap(SharedPolicyVecEnv, "reset", "env step")
+    timer.wrap(ResidualVecEnv, "step_async", "action map")
+    timer.wrap(ResidualVecEnv, "step_wait", "action map")
     timer.wrap(PassivityController, "batch", "baseline")
     timer.wrap(ActorCriticPolicy, "forward", "policy forward")
-    timer.wrap(ppo, "act", "policy forward")  # FastPPO's collection calls it instead of forward
-    timer.wrap(ppo, "value", "policy forward")  # and this instead of predict_values
-    timer.wrap(ppo, "make_plan", "policy forward")
     timer.wrap(ActorCriticPolicy, "predict_values", "policy forward")
     timer.wrap(RolloutBuffer, "add", "buffer")
-    timer.wrap(ppo, "store", "buffer")  # FastPPO's RolloutBuffer.add
     timer.wrap(RolloutBuffer, "compute_returns_and_advantage", "buffer")
     timer.wrap(PPO, "train", "update", absorb=True)
     timer.wrap(trainer.Trainer, "curve_point", "evaluation", absorb=True)
@@ -167,30 +174,14 @@ def cartpole_rate(steps: int, threads: int, n_envs: int = 32) -> float:
     return model.num_timesteps / (time.perf_counter() - t0)
 
 
-def residual_run(
-    out: Path, sb3_ppo: bool = False, torch_threads: int | None = None, **config: Any
-) -> dict[str, Any]:
+def residual_run(out: Path, torch_threads: int | None = None, **config: Any) -> dict[str, Any]:
     """One instrumented :func:`formation_rl.trainer.run` at the defaults but ``config``
-    (:class:`~formation_rl.config.TrainConfig` fields); ``sb3_ppo``: trained by
-    ``stable_baselines3.PPO`` and ``VecNormalize`` themselves instead of the registry's
-    ``FastPPO`` and train.py's ``FastVecNormalize`` (SB3's own loops: the same numbers but for
-    the rollout's tanh, torch's there and numpy's in ``FastPPO``, so the results differ in
-    the last bits);
-    ``torch_threads``: as ``train.py --torch-threads``."""
-    import dataclasses
-    import functools
-
-    from stable_baselines3.common.vec_env import VecNormalize
-
-    from formation_rl import algorithms, trainer
+    (:class:`~formation_rl.config.TrainConfig` fields); ``torch_threads``: as
+    ``train.py --torch-threads``."""
     from formation_rl.config import TrainConfig
     from formation_rl.trainer import run
 
     cfg = TrainConfig(**config)
-    entry, make_env = algorithms.ALGORITHMS["ppo"], trainer.make_train_env
-    if sb3_ppo:  # SB3's PPO and VecNormalize
-        algorithms.ALGORITHMS["ppo"] = dataclasses.replace(entry, subclass=None)
-        trainer.make_train_env = functools.partial(make_env, normalizer=VecNormalize)
     timer = PhaseTimer()
     instrument(timer)
     try:
@@ -199,7 +190,6 @@ def residual_run(
         total = time.perf_counter() - t0
     finally:
         timer.restore()
-        algorithms.ALGORITHMS["ppo"], trainer.make_train_env = entry, make_env
     seconds = dict(timer.seconds)
     seconds["other"] = total - sum(seconds.values())
     return {"info": info, "total": total, "seconds": seconds}
@@ -275,11 +265,6 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     )
     p.add_argument("--local-reward", type=float, default=None, help="as train.py")
     p.add_argument("--max-steps", type=int, default=None, help="episode length (smoke tests)")
-    p.add_argument(
-        "--sb3-ppo",
-        action="store_true",
-        help="also train the same run with stable_baselines3.PPO and VecNormalize (SB3's loops)",
-    )
     p.add_argument("--torch-threads", type=int, default=None, help="as train.py")
     p.add_argument(
         "--compare-threads",
@@ -321,12 +306,6 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             )
         res = residual_run(Path(tmp) / "main", torch_threads=args.torch_threads, **config)
         variants = []
-        if args.sb3_ppo:
-            label = "trained by `stable_baselines3.PPO` and `VecNormalize` (SB3's own loops)"
-            run_ = residual_run(
-                Path(tmp) / "sb3", sb3_ppo=True, torch_threads=args.torch_threads, **config
-            )
-            variants.append((label, run_))
         if args.compare_threads is not None:
             label = f"with {args.compare_threads} torch threads"
             run_ = residual_run(Path(tmp) / "t", torch_threads=args.compare_threads, **config)
@@ -341,7 +320,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 def variant_line(label: str, base: dict[str, Any], other: dict[str, Any]) -> str:
     """The same run again, ``other``, against ``base``: collection and update times (the
     one-time setup is left out: a later run in the process does not pay its imports again) and
-    whether the final comparisons agree (``--sb3-ppo``, ``--compare-threads``)."""
+    whether the final comparisons agree (``--compare-threads``)."""
 
     def parts(r: dict[str, Any]) -> tuple[float, float]:
         return sum(r["seconds"].get(p, 0.0) for p in COLLECTION), r["seconds"].get("update", 0.0)

@@ -63,37 +63,3 @@ def test_normalised_env_actions_are_refused_with_a_reason():
     cfg = make_config("distance", normalize_actions=True)
     with pytest.raises(ValueError, match="normalize_actions=False"):
         make_action_map(cfg, 1.0)
-
-
-@pytest.mark.parametrize("dtype", [np.float32, np.float64])
-def test_compiled_residual_force_is_numpys(dtype, monkeypatch):
-    """formation_rl.action_maps_numba gives the numpy path's force bit for bit: sums inside
-    and beyond ±ū, actions at the unit box's edge and its tolerance, a NaN baseline, actions
-    that were float32 (a learner's) or float64."""
-    kernel = pytest.importorskip("formation_rl.action_maps_numba")
-    rng = np.random.default_rng(7)
-    amap = ActionMap("residual", 0.7, 2.0)
-    base = rng.normal(scale=2.0, size=(16, 4, 2))
-    base[0, 0] = [np.nan, 2.0]
-    base[1, 1] = [-2.0, 2.0]
-    a = rng.uniform(-1, 1, size=(16, 4, 2)).astype(dtype)
-    a[0, 3] = [1.0, -1.0]
-    a[1, 0] = [1.0 + 9e-7, -(1.0 + 9e-7)]  # inside the check's tolerance
-    a[1, 2] = [0.0, -0.0]
-    a = a.astype(float)
-    assert kernel.applies(base, a)
-    got = kernel.residual_force(base, a, amap.scale, amap.bound)
-    assert np.array_equal(compose_force(amap, base, a), got, equal_nan=True)  # the kernel's
-    monkeypatch.setenv("FORMATION_ENVS_BACKEND", "numpy")
-    want = compose_force(amap, base, a)
-    np.testing.assert_array_equal(got, want)
-    assert np.signbit(got).tolist() == np.signbit(want).tolist()
-
-
-@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf, 1.5, -(1 + 2e-6)])
-def test_compiled_residual_force_leaves_invalid_actions_to_the_check(bad):
-    kernel = pytest.importorskip("formation_rl.action_maps_numba")
-    base = np.zeros((2, 3, 2))
-    a = np.zeros((2, 3, 2))
-    a[1, 1, 1] = bad
-    assert kernel.residual_force(base, a, 1.0, 2.0) is None

@@ -28,8 +28,7 @@ def test_registry_names_real_sb3_classes():
 
     for name in ALGOS:
         cls = algo_class(name)
-        assert issubclass(cls, getattr(sb3, name.upper()))  # SB3's class or a drop-in subclass
-        assert (cls is getattr(sb3, name.upper())) == (get_algorithm(name).subclass is None)
+        assert cls is getattr(sb3, name.upper())  # SB3's own class, no subclass
         off = hasattr(cls, "save_replay_buffer")
         assert off == get_algorithm(name).off_policy, name
 
@@ -77,3 +76,27 @@ def test_resolution_fills_ppo_rollouts_and_caps_off_policy_buffers():
     hp, pk = resolve_hparams("td3", {}, rollout_steps=400, per_step=4, timesteps=10**7)
     assert hp["buffer_size"] == ALGORITHMS["td3"].defaults["buffer_size"]
     assert pk == {"net_arch": [64, 64]}
+
+
+def test_ppo_loads_a_model_file_with_a_subclass_option(tmp_path):
+    """A model.zip written by a PPO subclass with its own constructor option (the earlier
+    FastPPO's ``exact_rollouts``, which SB3's ``save`` writes into the file's data) loads as
+    SB3's PPO with the same parameters."""
+    pytest.importorskip("stable_baselines3")
+    import zipfile
+
+    import torch
+    from stable_baselines3.common.env_util import make_vec_env
+
+    from formation_rl.algorithms import algo_class
+
+    ppo = algo_class("ppo")
+    model = ppo("MlpPolicy", make_vec_env("Pendulum-v1", n_envs=1), n_steps=64, device="cpu")
+    model.exact_rollouts = False  # as FastPPO.__init__ set it
+    model.save(tmp_path / "model.zip")
+    with zipfile.ZipFile(tmp_path / "model.zip") as z:
+        assert '"exact_rollouts": false' in z.read("data").decode()
+    loaded = ppo.load(tmp_path / "model.zip", device="cpu")
+    assert type(loaded) is ppo
+    for key, value in model.policy.state_dict().items():
+        assert torch.equal(value, loaded.policy.state_dict()[key]), key

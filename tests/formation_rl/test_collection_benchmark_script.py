@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import os
-
 import pytest
 from rl_helpers import load_script
 
@@ -11,22 +9,18 @@ pytest.importorskip("stable_baselines3")
 torch = pytest.importorskip("torch")
 
 
-def test_every_variant_is_timed(capsys, monkeypatch):
-    monkeypatch.delenv("FORMATION_ENVS_BACKEND", raising=False)
+@pytest.mark.slow
+def test_every_variant_is_timed(capsys):
     bench = load_script("collection_benchmark")
-    res = bench.main(["--rollouts", "1", "--threads", "2", "--numpy", "--exact"])
+    res = bench.main(["--rollouts", "1", "--threads", "2"])
     assert torch.get_num_threads() == 1  # restored for whatever runs next
-    assert "FORMATION_ENVS_BACKEND" not in os.environ  # the numpy variant's switch, undone
-    for name in ("sb3", "fast", "fast-2", "fast-numpy", "fast-exact"):
-        assert res[name]["collect"] > 0 and res[name]["update"] > 0, name
+    for name in ("1", "2"):
+        t = res["variants"][name]
+        assert t["collect"] > 0 and t["update"] > 0, name
+        assert 0 < t["env"] < t["collect"], name  # the env side is timed inside collection
+        assert t["learner"] == pytest.approx(t["collect"] - t["env"]), name
     out = capsys.readouterr().out
-    assert "| fast-2 |" in out and "| fast-numpy |" in out and "collection / sb3" in out
-    assert "| fast-exact |" in out
-    tanh = res["tanh"]
-    assert tanh["torch_rollout"] > 0 and tanh["numpy_minibatch"] > 0
-    assert tanh["max_ulp"] <= 1  # both faithful: never more than one unit in the last place apart
-    assert 0 < tanh["differ"] < 1 and tanh["torch_exact"] > 0.99
-    assert "torch's tanh layers in `fast`'s update" in out and "rounding over 10⁶ entries" in out
+    assert "| 2 |" in out and "env side (s)" in out and "collection / 1 thread" in out
 
 
 @pytest.mark.parametrize("argv", [["--rollouts", "0"], ["--threads", "0"]])

@@ -34,7 +34,6 @@ def test_benchmark_times_every_phase_of_a_tiny_run(capsys):
             "16",
             "--eval-episodes",
             "2",
-            "--sb3-ppo",
             "--compare-threads",
             "2",
         ]
@@ -47,13 +46,11 @@ def test_benchmark_times_every_phase_of_a_tiny_run(capsys):
     assert res["info"]["num_timesteps"] >= 256 and res["cartpole"] > 0
     out = capsys.readouterr().out
     assert "agent-steps/s" in out and "| update |" in out and "CartPole" in out
-    # the same run through SB3's own rollout loop (torch's tanh in the rollout, not numpy's)
-    (_, sb3_run), (_, threads_run) = res["variants"]
-    assert sb3_run["info"]["num_timesteps"] == res["info"]["num_timesteps"]
-    assert "the same run trained by `stable_baselines3.PPO`" in out
-    same = sb3_run["info"]["comparison"] == res["info"]["comparison"]
-    assert f"final comparison {'identical' if same else 'different'}" in out
+    ((_, threads_run),) = res["variants"]
+    assert threads_run["info"]["num_timesteps"] == res["info"]["num_timesteps"]
     assert threads_run["info"]["torch_threads"] == 2 and "with 2 torch threads" in out
+    same = threads_run["info"]["comparison"] == res["info"]["comparison"]
+    assert f"final comparison {'identical' if same else 'different'}" in out
 
 
 def test_phase_timer_subtracts_nested_calls_and_restores():

@@ -156,28 +156,8 @@ def test_out_of_box_and_nan_actions_are_rejected():
         env.step({"agent_0": np.zeros(2)})
 
 
-def _vec_forces(monkeypatch, backend: str, actions: list[np.ndarray]) -> list[np.ndarray]:
-    monkeypatch.setenv("FORMATION_ENVS_BACKEND", backend)
-    venv = ResidualVecEnv(SharedPolicyVecEnv("bearing", 3, seed=2, conditions="hard"))
-    venv.reset()
-    out = []
-    for a in actions:
-        venv.step(a)
-        out.append(venv.unwrapped.engine.last_force.copy())
-    return out
-
-
-def test_vecenv_residual_force_is_the_same_on_both_backends(monkeypatch, rng):
-    """The compiled residual map (with numba) commands numpy's forces bit for bit, and an
-    invalid action still gets compose_force's error naming it."""
-    pytest.importorskip("numba")
-    actions = [rng.uniform(-1, 1, size=(12, 2)).astype(np.float32) for _ in range(30)]
-    actions[3][:] = 1.0  # sums beyond ±ū
-    fast = _vec_forces(monkeypatch, "auto", actions)
-    slow = _vec_forces(monkeypatch, "numpy", actions)
-    for f, s in zip(fast, slow, strict=True):
-        np.testing.assert_array_equal(f, s)
-    monkeypatch.setenv("FORMATION_ENVS_BACKEND", "auto")
+def test_vecenv_invalid_action_error_names_the_entry():
+    """An invalid action of sub-env k = c · N + i gets compose_force's error naming (c, i, j)."""
     venv = ResidualVecEnv(SharedPolicyVecEnv("bearing", 3, seed=2))
     venv.reset()
     bad = np.zeros((12, 2), np.float32)
