@@ -121,15 +121,15 @@ def seed_envs(venv, cfg: TrainConfig, seed: int) -> None:
     venv.seed(ENV_SEED_STRIDE * seed)
 
 
-def make_model(cfg: TrainConfig, venv, out: Path | None = None, cls=None, **extra: Any):
-    """A fresh SB3 model for the run (:meth:`TrainConfig.hyperparameters`), seeded: of class
-    ``cls`` (default: the registry's, :func:`~formation_rl.algorithms.algo_class`) with SB3
-    keyword arguments ``extra`` on top, logging to TensorBoard under ``out`` if given."""
+def make_model(cfg: TrainConfig, venv, out: Path | None = None, **extra: Any):
+    """A fresh SB3 model for the run (:meth:`TrainConfig.hyperparameters`), seeded: of the
+    registry's class (:func:`~formation_rl.algorithms.algo_class`) with SB3 keyword arguments
+    ``extra`` on top, logging to TensorBoard under ``out`` if given."""
     import torch
 
     hp, policy_kwargs = cfg.hyperparameters()
     torch.manual_seed(cfg.seed)
-    model = (algo_class(cfg.algo) if cls is None else cls)(
+    model = algo_class(cfg.algo)(
         "MlpPolicy",
         venv,
         seed=cfg.seed,
