@@ -16,7 +16,7 @@ from formation_rl.action_maps import MODES, make_action_map
 from formation_rl.algorithms import ALGOS, check_hparams, resolve_hparams
 
 #: Default budget of the main job (agent-steps): ≈ 3 min single-threaded on the idle 2-core
-#: machine (measured end to end: docs/training_speed.md, "The main job's budget").
+#: machine (measured end to end: docs/training_speed.md, "The main job").
 MAIN_TIMESTEPS = 3_000_000
 MAIN_TASK = "distance"
 MAIN_CONDITIONS = "hard"
@@ -29,7 +29,7 @@ EVAL_SEED = 1_000_000
 #: spread (--stagger, formation_rl.stagger) so that a rollout of ROLLOUT_COPIES episodes' worth
 #: of steps (n_steps = ROLLOUT_COPIES · T / N_ENVS per copy) still shows every phase: as many
 #: samples and PPO iterations as ROLLOUT_COPIES copies with whole-episode rollouts, at about
-#: 1.5× the rate (docs/training_speed.md, "The defaults since this round").
+#: 1.5× the rate (docs/training_speed.md, "The defaults").
 N_ENVS = 32
 ROLLOUT_COPIES = 8
 #: Copies of the centralised route (whole-episode rollouts; its envs cannot be staggered).
@@ -57,8 +57,8 @@ ENV_SEED_STRIDE = 1000
 REWARD_CLIP = 10.0
 #: Weight β of each agent's own share of the cost in its training reward (parameter sharing;
 #: formation_envs.cost_shares, docs/theory.md §10). 0.5 learns faster than the shared reward on
-#: distance and about as well on bearing (docs/training_speed.md, "The defaults since this
-#: round"); runs saved before it existed used the shared reward, β = 0 (TrainConfig.from_dict).
+#: distance and about as well on bearing (docs/training_speed.md, "The defaults"); runs saved
+#: before it existed used the shared reward, β = 0 (TrainConfig.from_dict).
 LOCAL_REWARD = 0.5
 
 
