@@ -107,15 +107,14 @@ def action_map_of(venv):
     return wrapper.action_map, wrapper.controller
 
 
-def make_train_env(cfg: TrainConfig, normalizer: type | None = None):
-    """VecNormalize(action map(env)) (module docstring), as
-    :class:`~formation_rl.normalize.FastVecNormalize` (SB3's numbers and saved file) unless
-    ``normalizer`` names another VecNormalize class (benchmarks pass SB3's own)."""
-    from formation_rl.normalize import FastVecNormalize
+def make_train_env(cfg: TrainConfig):
+    """SB3's ``VecNormalize`` (action map(env)) (module docstring), with the algorithm's
+    discount γ for the return R and the run's reward clip."""
+    from stable_baselines3.common.vec_env import VecNormalize
 
     gamma = {**get_algorithm(cfg.algo).defaults, **cfg.hparams}["gamma"]
     clip = REWARD_CLIP if cfg.reward_clip is None else float(cfg.reward_clip)
-    return (normalizer or FastVecNormalize)(
+    return VecNormalize(
         make_base_env(cfg), norm_obs=True, norm_reward=True, gamma=gamma, clip_reward=clip
     )
 
@@ -125,15 +124,15 @@ def seed_envs(venv, cfg: TrainConfig, seed: int) -> None:
     venv.seed(env_seed(seed))
 
 
-def make_model(cfg: TrainConfig, venv, out: Path | None = None, cls=None, **extra: Any):
-    """A fresh SB3 model for the run (:meth:`TrainConfig.hyperparameters`), seeded: of class
-    ``cls`` (default: the registry's, :func:`~formation_rl.algorithms.algo_class`) with SB3
-    keyword arguments ``extra`` on top, logging to TensorBoard under ``out`` if given."""
+def make_model(cfg: TrainConfig, venv, out: Path | None = None, **extra: Any):
+    """A fresh SB3 model for the run (:meth:`TrainConfig.hyperparameters`), seeded: of the
+    registry's class (:func:`~formation_rl.algorithms.algo_class`) with SB3 keyword arguments
+    ``extra`` on top, logging to TensorBoard under ``out`` if given."""
     import torch
 
     hp, policy_kwargs = cfg.hyperparameters()
     torch.manual_seed(cfg.seed)
-    model = (algo_class(cfg.algo) if cls is None else cls)(
+    model = algo_class(cfg.algo)(
         "MlpPolicy",
         venv,
         seed=cfg.seed,
