@@ -496,7 +496,8 @@ def run(
             progress=progress,
             stop_after=stop_after,
             on_curve_point=on_curve_point,
-            finish_phases=4 if evaluate else 2,  # save, plot (+ the baseline's and the policy's)
+            # save, plot, and the evaluations of the baselines and the policy
+            finish_phases=2 + (2 + len(_tuned_reference(cfg)) if evaluate else 0),
         )
         if resume:
             tr.resume()
@@ -515,6 +516,20 @@ def run(
     return info
 
 
+def _tuned_reference(cfg: TrainConfig) -> dict[str, str]:
+    """``{"tuned baseline": "tuned"}`` where gains are tuned for the run's task and conditions
+    (:mod:`baselines.tuned`): the law a learner must beat, beside the paper's."""
+    from baselines.tuned import tuned_gains
+
+    if cfg.preset is not None or cfg.env_kwargs:
+        return {}  # the gains were tuned on the benchmark's random starts and episode length
+    try:
+        tuned_gains(cfg.task, cfg.conditions or "nominal")
+    except ValueError:
+        return {}
+    return {"tuned baseline": "tuned"}
+
+
 def _finish(tr: Trainer, info: dict[str, Any], evaluate: bool) -> None:
     """The finished run's curves and (``evaluate``) its comparison with the baseline: a verdict
     line and the run directory printed, the full table written to ``evaluation.md``/``.csv``
@@ -525,25 +540,32 @@ def _finish(tr: Trainer, info: dict[str, Any], evaluate: bool) -> None:
     if evaluate:
         from baselines.metrics import markdown_table, write_csv
 
+        label = f"{cfg.algo} {cfg.mode}"
+        policies = {"paper baseline": "baseline", **_tuned_reference(cfg), label: str(out)}
         rows, csv_rows, per_episode = compare(
             out,
             cfg,
             cfg.eval_episodes,
-            on_policy=lambda label: tr.phase(f"evaluating {label} on {cfg.eval_episodes} episodes"),
+            policies,
+            on_policy=lambda name: tr.phase(f"evaluating {name} on {cfg.eval_episodes} episodes"),
         )
         tr.phase(None)
-        (label, metrics), (ref_label, ref) = reversed(per_episode.items())
-        line = verdict(label, metrics, ref_label, ref)
+        lines = [
+            verdict(label, per_episode[label], ref, per_episode[ref])
+            for ref in policies
+            if ref != label
+        ]
         head = (
             f"{cfg.name}: {info['num_timesteps']} agent-steps in "
             f"{info['train_seconds']:.0f} s ({info['steps_per_second']:.0f} steps/s); "
-            f"{cfg.eval_episodes} episodes, seeds {EVAL_SEED}…\n\n{line}\n\n"
+            f"{cfg.eval_episodes} episodes, seeds {EVAL_SEED}…\n\n" + "\n".join(lines) + "\n\n"
         )
         runs.atomic_write(out / runs.EVALUATION_MD, head + markdown_table(rows))
         tmp = out / f".{runs.EVALUATION_CSV}.tmp"
         write_csv(tmp, csv_rows)
         os.replace(tmp, out / runs.EVALUATION_CSV)
-        print(f"verdict: {line}")
-        print(f"run directory: {out} (evaluation.md: every metric of both policies)")
+        for line in lines:
+            print(f"verdict: {line}")
+        print(f"run directory: {out} (evaluation.md: every metric of every policy)")
         info["comparison"] = csv_rows
     tr.phase(None)

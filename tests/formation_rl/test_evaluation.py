@@ -58,6 +58,21 @@ def test_a_run_prints_its_verdict_and_directory_not_the_wide_table(ppo_run_outpu
     lines = printed.strip().splitlines()
     assert lines[-2].startswith("verdict: ppo residual: episode cost ")
     assert lines[-1].startswith(f"run directory: {out}")
-    assert "| baseline |" not in printed  # the table is in evaluation.md
+    assert "| paper baseline |" not in printed  # the table is in evaluation.md
     table = (out / "evaluation.md").read_text()
-    assert lines[-2].removeprefix("verdict: ") in table and "| baseline |" in table
+    assert lines[-2].removeprefix("verdict: ") in table and "| paper baseline |" in table
+
+
+def test_the_tuned_baseline_joins_the_comparison_where_gains_are_tuned():
+    from formation_rl.trainer import _tuned_reference
+
+    assert _tuned_reference(TrainConfig(task="distance", conditions="hard")) == {
+        "tuned baseline": "tuned"
+    }
+    assert _tuned_reference(TrainConfig(task="bearing", conditions=None)) == {
+        "tuned baseline": "tuned"
+    }
+    # tuned on the benchmark's random starts and horizon only; not for other bundles
+    assert _tuned_reference(TrainConfig(task="distance", conditions="windy")) == {}
+    assert _tuned_reference(TrainConfig(task="distance", env_kwargs={"max_steps": 20})) == {}
+    assert _tuned_reference(TrainConfig(task="distance", preset="paper")) == {}

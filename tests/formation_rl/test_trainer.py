@@ -43,10 +43,10 @@ def test_ppo_run_writes_everything_and_compares(ppo_run):
         assert (out / name).is_file(), name
     assert list((out / "tb").rglob("events.out.tfevents*")), "no TensorBoard log"
     labels = [row["policy"] for row in info["comparison"]]
-    assert labels == ["baseline", "ppo residual"]
+    assert labels == ["paper baseline", "ppo residual"]
     assert all(row["episodes"] == 2 for row in info["comparison"])
     table = (out / "evaluation.md").read_text()
-    assert "| baseline |" in table and "| ppo residual |" in table
+    assert "| paper baseline |" in table and "| ppo residual |" in table
     # episode statistics (VecMonitor) reach the log: one row per finished copy-episode
     rows = read_csv(out / "curve.csv")
     assert len(rows) >= 2 * (1024 // 4 // MAX_STEPS // 2)
