@@ -194,9 +194,10 @@ def rollout(
     ``record_states`` also stores the true positions and velocities (for figures);
     ``initial_positions`` (N, d) fixes the start of every episode (the env's
     ``reset(options={"initial_positions": ...})``). ``progress``: an optional tqdm bar,
-    advanced once per batched step.
+    advanced once per batched step. The rewards are always the honest ones (``reward="cost"``,
+    :meth:`~formation_envs.config.EnvConfig.honest`), whatever training reward ``source`` has.
     """
-    config = config_of(source)
+    config = config_of(source).honest()  # a training reward option never enters the cost
     seeds = list(seeds)
     if not seeds:
         raise ValueError("rollout needs at least one seed")

@@ -7,7 +7,7 @@ import math
 import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 from typing import Any
 
@@ -64,6 +64,17 @@ MAX_MAGNITUDE = 1e9
 #: A random start's Gaussian offsets are bounded by this many standard deviations (in
 #: :data:`MAX_MAGNITUDE`'s check; a larger draw has probability below 1e-20).
 START_NOISE_SIGMAS = 10.0
+#: The training rewards (``reward=``; docs/theory.md §9 and §12): ``"cost"`` r_k = −dt · c_k, the
+#: honest cost every evaluation measures, and ``"log"`` r_k = −dt · log(1 + min(c_k, C) / s),
+#: with an early end once c_k > C.
+REWARDS = ("cost", "log")
+#: Default cost scale s of ``reward="log"``: log(1 + c/s) ≈ c/s for per-step costs c ≪ s.
+DEFAULT_REWARD_SCALE = 1.0
+#: Default divergence threshold C of ``reward="log"``: an episode whose per-step cost c_k
+#: exceeds it ends (terminated), charged the rest of its horizon at log(1 + C/s). It is 20 × the
+#: largest per-step cost of the paper baseline on the benchmark's nominal episodes of any task
+#: (tests/test_reward.py checks that the baseline never reaches it).
+DEFAULT_DIVERGENCE_COST = 1000.0
 
 _ARRAY_FIELDS = ("initial_positions", "target_velocity", "masses", "friction")
 
@@ -103,10 +114,20 @@ class EnvConfig:
     effort_weight: float
     conditions: Conditions = field(default_factory=Conditions)
     normalize_actions: bool = False
+    reward: str = "cost"
+    reward_scale: float | None = None  # s of reward="log", else None
+    divergence_cost: float | None = None  # C of reward="log", else None
 
     def __post_init__(self) -> None:
         for name in _ARRAY_FIELDS:
             object.__setattr__(self, name, _frozen(getattr(self, name)))
+
+    def honest(self) -> EnvConfig:
+        """This configuration with the honest reward ``"cost"`` (r_k = −dt · c_k plus the
+        termination charge): what every evaluation measures (docs/theory.md §12)."""
+        if self.reward == "cost":
+            return self
+        return replace(self, reward="cost", reward_scale=None, divergence_cost=None)
 
     @property
     def action_bound(self) -> float:
@@ -245,6 +266,9 @@ _BASE_KEYWORDS = (
     "allow_flexible",
     "conditions",
     "normalize_actions",
+    "reward",
+    "reward_scale",
+    "divergence_cost",
 )
 
 
@@ -269,6 +293,9 @@ def make_config(
     allow_flexible: bool = False,
     conditions: str | Conditions | dict[str, Any] | None = None,
     normalize_actions: bool = False,
+    reward: str = "cost",
+    reward_scale: float | None = None,
+    divergence_cost: float | None = None,
     **condition_options: Any,
 ) -> EnvConfig:
     """Resolve the env's keyword arguments into a validated :class:`EnvConfig`.
@@ -276,6 +303,9 @@ def make_config(
     ``max_cycles`` is PettingZoo's name of ``max_steps`` (give one, or both equal).
     ``n_agents`` (and ``dim``, default 2) build the task's rigid N-agent formation
     (:meth:`~formation_envs.tasks.Task.sized_formation`), started at random.
+    ``reward`` (:data:`REWARDS`) is the training reward: ``"cost"`` (the honest −dt · c_k) or
+    ``"log"`` (−dt · log(1 + min(c_k, C) / s), ending once c_k > C, with s = ``reward_scale``
+    and C = ``divergence_cost``; docs/theory.md §12).
     """
     unknown = sorted(set(condition_options) - set(CONDITION_FIELDS))
     if unknown:
@@ -349,6 +379,7 @@ def make_config(
         )
     _check_magnitude("dt", dt, " s")
     _check_magnitude("effort_weight", effort_weight)
+    reward, reward_scale, divergence_cost = check_reward(reward, reward_scale, divergence_cost)
     if max_steps is None:
         max_steps = _default_max_steps(example.horizon, dt)
     max_steps = _check_max_steps(max_steps, steps_name)
@@ -396,11 +427,41 @@ def make_config(
         effort_weight=effort_weight,
         conditions=cond,
         normalize_actions=bool(normalize_actions),
+        reward=reward,
+        reward_scale=reward_scale,
+        divergence_cost=divergence_cost,
     )
     _check_plant_and_start(config)
     if initial_positions is None:  # random starts: fail now, not at the first reset()
         sample_start(config, np.random.default_rng(0))
     return config
+
+
+def check_reward(
+    reward: Any, reward_scale: Any = None, divergence_cost: Any = None
+) -> tuple[str, float | None, float | None]:
+    """``(reward, s, C)`` validated: s and C (defaults :data:`DEFAULT_REWARD_SCALE`,
+    :data:`DEFAULT_DIVERGENCE_COST`) are positive finite numbers given only with ``"log"``."""
+    if not isinstance(reward, str):
+        raise ArgumentTypeError(f"reward must be one of {REWARDS}, got {reward!r}")
+    if reward not in REWARDS:
+        raise UnknownNameError(
+            f"unknown reward {reward!r}{did_you_mean(reward, REWARDS)}; choose from {REWARDS}"
+        )
+    if reward == "cost":
+        for name, value in (("reward_scale", reward_scale), ("divergence_cost", divergence_cost)):
+            if value is not None:
+                raise ConfigError(
+                    f"{name} is a parameter of reward='log'; the honest reward='cost' has none"
+                )
+        return reward, None, None
+    scale = DEFAULT_REWARD_SCALE if reward_scale is None else reward_scale
+    limit = DEFAULT_DIVERGENCE_COST if divergence_cost is None else divergence_cost
+    scale = _number("reward_scale", scale, strict=True)
+    limit = _number("divergence_cost", limit, strict=True)
+    _check_magnitude("reward_scale", scale)
+    _check_magnitude("divergence_cost", limit)
+    return reward, scale, limit
 
 
 def _check_plant_and_start(config: EnvConfig) -> None:

@@ -118,6 +118,41 @@ def episode_rewards(
     return worst, rewards
 
 
+def log_transform(cost: Array, scale: float, limit: float) -> Array:
+    """ρ(c) = log(1 + min(c, C) / s) (docs/theory.md §12), C = ``limit``, s = ``scale``; a
+    non-finite c counts as C, so ρ ∈ [0, ρ(C)]."""
+    capped = np.where(cost <= limit, cost, limit)  # NaN compares False: C
+    return np.log1p(capped / scale)
+
+
+def step_rewards(config: EnvConfig, cost: Array) -> Array:
+    """The per-step part of the reward, before any termination charge: −dt · c_k
+    (``reward="cost"``) or −dt · ρ(c_k) (``reward="log"``)."""
+    if config.reward == "cost":
+        return -config.dt * cost
+    return -config.dt * log_transform(cost, config.reward_scale, config.divergence_cost)
+
+
+def log_rewards(
+    cost: Array,
+    steps: Array,
+    terminated: Array,
+    horizon: int,
+    dt: float,
+    scale: float,
+    limit: float,
+) -> Array:
+    """Rewards of ``reward="log"`` (docs/theory.md §12): r_k = −dt · ρ(c_k), and a copy
+    terminated at step k is also charged the rest of its horizon at ρ's largest value,
+    r_k −= dt · (T − k) · ρ(C). Every continuation's per-step values are ≤ ρ(C), so ending
+    early never pays."""
+    rewards = -dt * log_transform(cost, scale, limit)
+    if _any(terminated):
+        remaining = np.maximum(horizon - steps, 0)
+        rewards = rewards - np.where(terminated, dt * remaining * np.log1p(limit / scale), 0.0)
+    return rewards
+
+
 #: The keys ``reset(options=)`` reads in every env form (the vector envs add ``reset_mask``).
 RESET_OPTIONS: tuple[str, ...] = ("initial_positions",)
 
@@ -355,9 +390,16 @@ class Engine:
                 sim.set_state(q_prev[~finite], qdot_prev[~finite], ~finite)
                 infos = self.infos(effort)
             terminated = (infos["min_constraint_distance"] < cfg.collision_radius) | ~finite
-        self.worst_cost, rewards = episode_rewards(
-            cost, self.worst_cost, self.steps, terminated, cfg.max_steps, cfg.dt
-        )
+        if cfg.reward == "cost":
+            self.worst_cost, rewards = episode_rewards(
+                cost, self.worst_cost, self.steps, terminated, cfg.max_steps, cfg.dt
+            )
+        else:  # "log": the formation diverged once c_k > C (NaN: already terminated)
+            terminated = terminated | (cost > cfg.divergence_cost)
+            rewards = log_rewards(
+                cost, self.steps, terminated, cfg.max_steps, cfg.dt,
+                cfg.reward_scale, cfg.divergence_cost,
+            )  # fmt: skip
         self.last_obs = obs
         truncated = ~terminated & (self.steps >= cfg.max_steps)
         return StepResult(obs, rewards, terminated, truncated, infos, cost)

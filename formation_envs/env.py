@@ -69,7 +69,9 @@ COMMON_DOC = """
     M_τ = max(H^cl(s_0), c_1, …, c_τ) its worst per-step cost and T = ``max_steps``. So no
     policy gains by ending early: the charge is at least the cost of any continuation whose
     per-step costs stay at or below M_τ (the argument: docs/theory.md §9). Episodes that run to
-    the horizon are unaffected.
+    the horizon are unaffected. ``reward="log"`` trains on the bounded
+    r_k = −dt · log(1 + min(c_k, C)/s) instead, ending once c_k > C and charging
+    dt · (T − τ) · log(1 + C/s) (docs/theory.md §12); evaluations measure the honest cost.
 
     **Starting state.** ``preset="paper"``: the paper's example exactly (docs/theory.md §4).
     ``preset=None`` (default): a random placement of the target shape (a motion the constraints

@@ -49,7 +49,8 @@ class TorchRLFormationEnv(EnvBase):
       with ``normalize_actions=True`` in [−1, 1], the force being u_i = a_i · max_force (an
       action outside the bounds, NaN or inf raises ``ValueError``; nothing is clipped).
     * ``("agents", "reward")`` ``(B, N, 1)`` float32: the copy's shared reward
-      r = −dt · (H^cl + effort_weight · Σ_i |u_i|²), repeated for each agent.
+      r = −dt · (H^cl + effort_weight · Σ_i |u_i|²), repeated for each agent; with
+      ``reward="log"`` the bounded training reward of docs/theory.md §12 (ending on divergence).
     * ``"done"``, ``"terminated"``, ``"truncated"`` ``(B, 1)`` bool, and the same under
       ``"agents"`` ``(B, N, 1)``: all agents of a copy end together. Terminated: constraint
       partners closer than ``collision_radius`` or a non-finite state; truncated: ``max_steps``.

@@ -54,6 +54,7 @@ from formation_envs.engine import (
     as_action_array,
     check_reset_options,
     render_fps,
+    step_rewards,
 )
 from formation_envs.errors import (
     ActionError,
@@ -364,7 +365,7 @@ class _SharedPolicyVecEnv(_BatchedTask):
             return np.repeat(res.rewards, self.n_agents)
         eng, sim = self.engine, self.engine.sim
         with np.errstate(invalid="ignore", over="ignore"):
-            step_reward = -self.config.dt * res.costs
+            step_reward = step_rewards(self.config, res.costs)
         return cost_shares_numba.agent_rewards(
             sim.qdot, sim.target_velocity, sim.masses, eng.applied_force,
             self._shares.energy_shares(sim.q, sim.constraint_errors()),

@@ -53,6 +53,7 @@ CONFIG_FLAGS: tuple[tuple[str, str, Any], ...] = (
     ("--tank-initial", "tank_initial", None),
     ("--reward-clip", "reward_clip", None),
     ("--local-reward", "local_reward", None),
+    ("--reward", "reward", None),
     ("--preset", "preset", None),
     ("--checkpoint-every", "checkpoint_every", None),
     ("--eval-episodes", "eval_episodes", EVAL_EPISODES),
@@ -170,6 +171,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="β in [0, 1]: each agent's training reward mixes in its own share of the cost "
         "(formation_envs.cost_shares; evaluation stays on the team cost); default "
         f"{LOCAL_REWARD:g}, 0 with --centralised; 0 is the shared reward",
+    )
+    p.add_argument(
+        "--reward",
+        default=None,
+        help="training reward (formation_envs reward=, docs/theory.md §12): 'log' (bounded, "
+        "ends on divergence) or 'cost' (the honest −dt·c_k); default 'log' with --mode pure, "
+        "'cost' otherwise; evaluation always measures the honest cost",
     )
     p.add_argument("--preset", default=None, help="env preset (default: random starts)")
     p.add_argument(

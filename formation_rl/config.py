@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field, fields
 from typing import Any
 
+from formation_envs.config import check_reward
 from formation_envs.cost_shares import check_local_weight
 from formation_envs.seeding import SEED_LIMIT, check_seed
 from formation_rl.action_maps import MODES, make_action_map
@@ -77,6 +78,10 @@ REWARD_CLIP = 10.0
 #: docs/training_speed.md; runs saved before the option existed used the shared reward, β = 0
 #: (TrainConfig.from_dict).
 LOCAL_REWARD = 0.5
+#: The training reward of each mode (formation_envs ``reward=``, docs/theory.md §12) unless
+#: ``--reward``: pure RL learns from the bounded ``"log"`` reward; residual and passive runs keep
+#: the honest ``"cost"`` they were always trained on. Evaluations always measure the honest cost.
+MODE_REWARDS = {"pure": "log", "residual": "cost", "passive": "cost"}
 
 
 @dataclass
@@ -98,6 +103,7 @@ class TrainConfig:
     tank_initial: float | None = None
     reward_clip: float | None = None  # None: REWARD_CLIP
     local_reward: float | None = None  # β (formation_envs.cost_shares); None: LOCAL_REWARD
+    reward: str | None = None  # the training reward (formation_envs REWARDS); None: MODE_REWARDS
     preset: str | None = None
     checkpoint_every: int | None = None
     eval_episodes: int = EVAL_EPISODES
@@ -164,6 +170,14 @@ class TrainConfig:
             raise ValueError(
                 "--augment appends the baseline force: it needs --mode residual or passive"
             )
+        if self.reward is None:
+            self.reward = MODE_REWARDS[self.mode]
+        if "reward" in self.env_kwargs:
+            raise ValueError("give the training reward as --reward, not in env_kwargs")
+        try:
+            check_reward(self.reward)
+        except ValueError as exc:
+            raise ValueError(f"--reward: {exc}") from None
         check_hparams(self.algo, self.hparams)
         env = self.env_config()
         try:
@@ -188,7 +202,8 @@ class TrainConfig:
         )
 
     def env_config(self):
-        """The validated ``EnvConfig`` of this run's envs (ValueError naming the argument)."""
+        """The validated ``EnvConfig`` of this run's training envs (ValueError naming the
+        argument); evaluations measure the honest cost of it (``EnvConfig.honest``)."""
         from formation_envs.config import make_config
 
         try:
@@ -199,8 +214,11 @@ class TrainConfig:
 
     @property
     def env_args(self) -> dict[str, Any]:
-        """Keyword arguments of every env of this run."""
+        """Keyword arguments of every env of this run (``reward`` only when not the default
+        ``"cost"``, so that runs saved before the option have the same ones)."""
         kw = dict(self.env_kwargs)
+        if self.reward != "cost":
+            kw["reward"] = self.reward
         if self.conditions is not None:
             kw["conditions"] = self.conditions
         if self.preset is not None:
@@ -236,8 +254,9 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
-        """A saved configuration (``run.json["config"]``); one saved before ``local_reward`` or
-        ``stagger`` existed was trained on the shared reward (β = 0), without staggering."""
+        """A saved configuration (``run.json["config"]``); one saved before ``local_reward``,
+        ``stagger`` or ``reward`` existed was trained on the shared reward (β = 0), without
+        staggering, on the honest ``"cost"``."""
         names = {f.name for f in fields(cls)}
-        legacy = {"local_reward": 0.0, "stagger": False}
+        legacy = {"local_reward": 0.0, "stagger": False, "reward": "cost"}
         return cls(**{**legacy, **{k: v for k, v in d.items() if k in names}})

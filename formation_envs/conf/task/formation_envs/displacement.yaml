@@ -6,3 +6,7 @@ dim: null
 max_steps: null
 conditions: null
 normalize_actions: true
+# the bounded training reward (docs/theory.md §12); "cost" is the honest −dt·c_k
+reward: log
+reward_scale: null
+divergence_cost: null
