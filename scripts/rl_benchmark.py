@@ -72,6 +72,10 @@ BENCHMARK_EPISODES = 32
 #: docs/rl_benchmark.md were trained so before train.py's defaults became per-agent shares and
 #: 32 staggered copies (formation_rl.config); keeping them keeps the runs reusable.
 BENCHMARK_LOCAL_REWARD = 0.0
+#: The honest training reward ``"cost"`` for every mode, pure included: the pure runs of
+#: docs/rl_benchmark.md were trained on it before ``--mode pure`` defaulted to ``"log"``
+#: (docs/theory.md §12; scripts/learnability.py trains on that one).
+BENCHMARK_REWARD = "cost"
 
 #: The repository root (the page's default home, whatever the working directory).
 ROOT = Path(__file__).resolve().parents[1]
@@ -123,6 +127,7 @@ def train_args(args: argparse.Namespace) -> list[str]:
     """The ``train.py`` flags every run of the sweep shares."""
     base = ["--algo", args.algo, "--timesteps", str(args.timesteps), "--n-envs", str(args.n_envs)]
     base += ["--local-reward", f"{BENCHMARK_LOCAL_REWARD:g}", "--no-stagger"]
+    base += ["--reward", BENCHMARK_REWARD]
     for item in args.hp:
         base += ["--hp", item]
     if args.max_steps is not None:
