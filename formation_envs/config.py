@@ -71,9 +71,9 @@ REWARDS = ("cost", "log")
 #: Default cost scale s of ``reward="log"``: log(1 + c/s) ≈ c/s for per-step costs c ≪ s.
 DEFAULT_REWARD_SCALE = 1.0
 #: Default divergence threshold C of ``reward="log"``: an episode whose per-step cost c_k
-#: exceeds it ends (terminated), charged the rest of its horizon at log(1 + C/s). It is 20 × the
-#: largest per-step cost of the paper baseline on the benchmark's nominal episodes of any task
-#: (tests/test_reward.py checks that the baseline never reaches it).
+#: exceeds it ends (terminated), charged the rest of its horizon at log(1 + C/s). It is over
+#: 10 × the paper baseline's largest per-step cost on the benchmark's episodes of every task,
+#: nominal and "hard" (tests/test_reward.py), so the baseline's episodes never end on it.
 DEFAULT_DIVERGENCE_COST = 1000.0
 
 _ARRAY_FIELDS = ("initial_positions", "target_velocity", "masses", "friction")
