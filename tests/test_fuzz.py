@@ -278,6 +278,13 @@ def keyword_value(name: str, task: str, n: int, d: int, ref: np.ndarray):
         "start_noise": st.one_of(positive(0.0, 1.0), st.sampled_from([50.0, 1e10, 1e300])),
         "effort_weight": st.one_of(positive(0.0, 1.0), st.sampled_from([1e10, 1e300])),
         "allow_flexible": st.booleans(),
+        "reward": st.sampled_from(["cost", "log", "log", "lgo", None, 1]),
+        "reward_scale": st.one_of(
+            st.none(), positive(1e-3, 1e3), st.sampled_from([0.0, -1.0, 1e300, "1"])
+        ),
+        "divergence_cost": st.one_of(
+            st.none(), positive(1.0, 1e6), st.sampled_from([0.0, float("inf"), 1e300])
+        ),
         "conditions": st.one_of(
             st.none(),
             st.sampled_from(sorted(BENCHMARK_CONDITIONS)),
