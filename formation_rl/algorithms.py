@@ -240,3 +240,27 @@ def model_kwargs(hp: dict[str, Any], action_dim: int) -> dict[str, Any]:
 
         kw["action_noise"] = NormalActionNoise(np.zeros(action_dim), np.full(action_dim, sigma))
     return kw
+
+
+def zero_action_output(model) -> None:
+    """Zero the weights and bias of the last linear layer of ``model``'s action output (SB3's
+    on-policy ``policy.action_net``, the off-policy ``policy.actor.mu`` and its target), so its
+    mean (deterministic) action is exactly a = 0 in every state: an untrained residual is
+    u^base. The rest of the network keeps SB3's initialisation, so gradients still reach that
+    layer; a Gaussian policy's ``log_std`` is unchanged."""
+    import torch
+
+    policy = model.policy
+    if hasattr(policy, "action_net"):
+        heads = [policy.action_net]
+    else:
+        heads = [
+            getattr(policy, name).mu for name in ("actor", "actor_target") if hasattr(policy, name)
+        ]
+    for head in heads:
+        layers = [m for m in head.modules() if isinstance(m, torch.nn.Linear)]
+        if not layers:
+            raise TypeError(f"{type(model).__name__}'s action output has no linear layer")
+        with torch.no_grad():
+            layers[-1].weight.zero_()
+            layers[-1].bias.zero_()

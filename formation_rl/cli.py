@@ -19,6 +19,7 @@ from typing import Any, NoReturn
 
 from formation_rl.action_maps import MODES
 from formation_rl.algorithms import ALGOS
+from formation_rl.baseline import BASES
 from formation_rl.config import (
     CURVE_EPISODES,
     EVAL_EPISODES,
@@ -47,6 +48,8 @@ CONFIG_FLAGS: tuple[tuple[str, str, Any], ...] = (
     ("--n-envs", "n_envs", None),
     ("--centralised", "centralised", False),
     ("--augment", "augment", False),
+    ("--base", "base", "paper"),
+    ("--zero-init", "zero_init", False),
     ("--stagger", "stagger", None),
     ("--residual-scale", "residual_scale", None),
     ("--tank-capacity", "tank_capacity", None),
@@ -127,6 +130,21 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         default=None,
         help="append the baseline force u^base_i to the learner's observation",
+    )
+    p.add_argument(
+        "--base",
+        choices=BASES,
+        default=None,
+        help="gains of the baseline u^base the residual and passive modes add their action to: "
+        "the paper's, or those tuned for the task and conditions (baselines.tuned; default: "
+        "paper)",
+    )
+    p.add_argument(
+        "--zero-init",
+        action="store_true",
+        default=None,
+        help="zero the policy's action output layer, so the untrained policy's mean action is 0 "
+        "(residual: exactly u^base)",
     )
     p.add_argument(
         "--stagger",

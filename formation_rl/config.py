@@ -15,6 +15,7 @@ from formation_envs.cost_shares import check_local_weight
 from formation_envs.seeding import SEED_LIMIT, check_seed
 from formation_rl.action_maps import MODES, make_action_map
 from formation_rl.algorithms import ALGOS, check_hparams, resolve_hparams
+from formation_rl.baseline import BASES
 
 #: Default budget of the main job (agent-steps); its wall time is measured in
 #: docs/training_speed.md.
@@ -92,6 +93,8 @@ class TrainConfig:
     n_envs: int | None = None  # None: N_ENVS, or N_ENVS_CENTRALISED with centralised
     centralised: bool = False
     augment: bool = False
+    base: str = "paper"  # the gains of u^base (formation_rl.baseline.BASES)
+    zero_init: bool = False  # the policy's mean action starts at 0 (algorithms.zero_action_output)
     stagger: bool | None = None  # None: True with parameter sharing
     residual_scale: float | None = None
     tank_capacity: float | None = None
@@ -160,6 +163,15 @@ class TrainConfig:
             raise ValueError(
                 "--stagger spreads the copies of the parameter-sharing env; drop --centralised"
             )
+        if self.base not in BASES:
+            raise ValueError(f"--base must be one of {BASES}, got {self.base!r}")
+        if self.base != "paper" and self.mode == "pure":
+            raise ValueError(
+                "--base sets the gains of the law the residual rests on: it needs --mode "
+                "residual or passive"
+            )
+        if not isinstance(self.zero_init, bool):
+            raise ValueError(f"--zero-init must be true or false, got {self.zero_init!r}")
         if self.augment and self.mode == "pure":
             raise ValueError(
                 "--augment appends the baseline force: it needs --mode residual or passive"
@@ -167,12 +179,23 @@ class TrainConfig:
         check_hparams(self.algo, self.hparams)
         env = self.env_config()
         try:
+            self.base_gains(env)
+        except ValueError as exc:
+            raise ValueError(f"--base {self.base}: {exc}") from None
+        try:
             self.action_map(env)
         except ValueError as exc:
             msg = str(exc)
             named = [(msg.find(k), k) for k in ("tank_capacity", "tank_initial") if k in msg]
             flag = min(named)[1].replace("_", "-") if named else "residual-scale"
             raise ValueError(f"--{flag}: {msg}") from None
+
+    def base_gains(self, env=None):
+        """The :class:`~baselines.passivity.Gains` of this run's u^base (``--base``; ValueError
+        when its task and conditions have no tuned gains)."""
+        from formation_rl.baseline import base_gains
+
+        return base_gains(self.env_config() if env is None else env, self.base)
 
     def action_map(self, env=None):
         """The run's :class:`~formation_rl.action_maps.ActionMap` (ValueError if invalid)."""
@@ -237,7 +260,8 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
         """A saved configuration (``run.json["config"]``); one saved before ``local_reward`` or
-        ``stagger`` existed was trained on the shared reward (β = 0), without staggering."""
+        ``stagger`` existed was trained on the shared reward (β = 0), without staggering, and
+        one saved before ``base``/``zero_init`` on the paper's gains, without zero init."""
         names = {f.name for f in fields(cls)}
         legacy = {"local_reward": 0.0, "stagger": False}
         return cls(**{**legacy, **{k: v for k, v in d.items() if k in names}})

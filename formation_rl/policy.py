@@ -229,7 +229,7 @@ def load_run_policy(
         vecnorm=vecnorm,
         action_map=amap,
         centralised=cfg.centralised,
-        controller=baseline_controller(config, layout, amap.bound),
+        controller=baseline_controller(config, layout, amap.bound, cfg.base_gains()),
         n_agents=config.n_agents,
         dim=config.dim,
         obs_size=layout.size,

@@ -35,13 +35,15 @@ def start_phases(num_copies: int, horizon: int) -> Array:
 
 class StaggeredStarts(_VecEnvWrapper):  # type: ignore[misc, valid-type]
     """SB3 ``VecEnvWrapper`` of a :class:`~formation_envs.vector.SharedPolicyVecEnv` whose
-    :meth:`reset` leaves copy c at episode step φ_c (module docstring); steps pass through."""
+    :meth:`reset` leaves copy c at episode step φ_c (module docstring); steps pass through.
+    ``base``: the gains of the law that plays the first φ_c steps (``"paper"``/``"tuned"``,
+    :func:`~formation_rl.baseline.base_gains`)."""
 
-    def __init__(self, venv) -> None:
+    def __init__(self, venv, base: str = "paper") -> None:
         if not hasattr(venv, "engine") or not hasattr(venv, "num_copies"):
             raise TypeError("StaggeredStarts wraps a SharedPolicyVecEnv (it needs its engine)")
         super().__init__(venv)
-        self.controller = baseline_controller(venv.config, venv.layout)
+        self.controller = baseline_controller(venv.config, venv.layout, base=base)
         self.phases = start_phases(venv.num_copies, venv.config.max_steps)
 
     def reset(self) -> Array:

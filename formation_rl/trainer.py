@@ -36,7 +36,7 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
 from formation_rl import artifacts, curves, runs
-from formation_rl.algorithms import algo_class, get_algorithm, model_kwargs
+from formation_rl.algorithms import algo_class, get_algorithm, model_kwargs, zero_action_output
 from formation_rl.config import (
     ENV_SEED_STRIDE,
     EVAL_SEED,
@@ -78,7 +78,12 @@ def make_base_env(cfg: TrainConfig):
 
         def make_one():
             return ResidualGymWrapper(
-                gym.make(gym_id(cfg.task), **kw), cfg.mode, cfg.residual_scale, cfg.augment, *tank
+                gym.make(gym_id(cfg.task), **kw),
+                cfg.mode,
+                cfg.residual_scale,
+                cfg.augment,
+                *tank,
+                base=cfg.base,
             )
 
         return VecMonitor(DummyVecEnv([make_one for _ in range(cfg.n_envs)]))
@@ -86,11 +91,12 @@ def make_base_env(cfg: TrainConfig):
 
     shared = SharedPolicyVecEnv(cfg.task, cfg.n_envs, local_reward=cfg.local_reward, **kw)
     return ResidualVecEnv(
-        StaggeredStarts(shared) if cfg.stagger else shared,
+        StaggeredStarts(shared, cfg.base) if cfg.stagger else shared,
         cfg.mode,
         cfg.residual_scale,
         cfg.augment,
         *tank,
+        base=cfg.base,
     )
 
 
@@ -127,7 +133,8 @@ def seed_envs(venv, cfg: TrainConfig, seed: int) -> None:
 def make_model(cfg: TrainConfig, venv, out: Path | None = None, **extra: Any):
     """A fresh SB3 model for the run (:meth:`TrainConfig.hyperparameters`), seeded: of the
     registry's class (:func:`~formation_rl.algorithms.algo_class`) with SB3 keyword arguments
-    ``extra`` on top, logging to TensorBoard under ``out`` if given."""
+    ``extra`` on top, logging to TensorBoard under ``out`` if given; with ``cfg.zero_init``
+    its action output zeroed (:func:`~formation_rl.algorithms.zero_action_output`)."""
     import torch
 
     hp, policy_kwargs = cfg.hyperparameters()
@@ -142,6 +149,8 @@ def make_model(cfg: TrainConfig, venv, out: Path | None = None, **extra: Any):
         policy_kwargs=policy_kwargs,
         **{**model_kwargs(hp, int(np.prod(venv.action_space.shape))), **extra},
     )
+    if cfg.zero_init:
+        zero_action_output(model)
     seed_envs(venv, cfg, cfg.seed)
     return model
 

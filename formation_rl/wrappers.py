@@ -54,6 +54,8 @@ class ResidualParallelEnv(BaseParallelWrapper):
     Args:
         env: a task's ``parallel_env(...)`` (or a wrapper of one).
         mode, scale, augment, tank_capacity, tank_initial: see :func:`make_action_map`.
+        base: the gains of u^base, ``"paper"`` or ``"tuned"``
+            (:func:`~formation_rl.baseline.base_gains`).
     """
 
     def __init__(
@@ -64,21 +66,22 @@ class ResidualParallelEnv(BaseParallelWrapper):
         augment: bool = False,
         tank_capacity: float | None = None,
         tank_initial: float | None = None,
+        base: str = "paper",
     ) -> None:
         super().__init__(env)
-        base = env.unwrapped
-        cfg = base.config
-        bound = action_bound(env.action_space(base.possible_agents[0]))
+        inner = env.unwrapped
+        cfg = inner.config
+        bound = action_bound(env.action_space(inner.possible_agents[0]))
         self.action_map = make_action_map(
             cfg, bound, mode, scale, augment, tank_capacity, tank_initial
         )
-        self.controller = baseline_controller(cfg, base.layout, bound)
+        self.controller = baseline_controller(cfg, inner.layout, bound, base)
         self.tanks = make_tanks(cfg, self.action_map)
-        self.size = base.layout.size
+        self.size = inner.layout.size
         act = _unit_box((cfg.dim,))
         obs = _learner_box(self.size + self.action_map.extra_obs(cfg.dim))
-        self.action_spaces = {a: act for a in base.possible_agents}
-        self.observation_spaces = {a: obs for a in base.possible_agents}
+        self.action_spaces = {a: act for a in inner.possible_agents}
+        self.observation_spaces = {a: obs for a in inner.possible_agents}
         self._obs: dict[str, Array] = {}
 
     def action_space(self, agent: str) -> spaces.Box:
@@ -144,7 +147,8 @@ class ResidualGymWrapper(gym.Wrapper):
     """The centralised gymnasium view with a joint unit action (N · d,).
 
     With ``augment=True`` and/or in passive mode the joint observation becomes the agents'
-    learner blocks [o_i, (u^base_i), (T_i / T_max)] stacked in agent order.
+    learner blocks [o_i, (u^base_i), (T_i / T_max)] stacked in agent order. ``base``: as for
+    :class:`ResidualParallelEnv`.
     """
 
     def __init__(
@@ -155,16 +159,17 @@ class ResidualGymWrapper(gym.Wrapper):
         augment: bool = False,
         tank_capacity: float | None = None,
         tank_initial: float | None = None,
+        base: str = "paper",
     ) -> None:
         super().__init__(env)
-        base = env.unwrapped
-        cfg = base.config
-        self.n_agents, self.dim, self.size = cfg.n_agents, cfg.dim, base.layout.size
+        inner = env.unwrapped
+        cfg = inner.config
+        self.n_agents, self.dim, self.size = cfg.n_agents, cfg.dim, inner.layout.size
         bound = action_bound(env.action_space)
         self.action_map = make_action_map(
             cfg, bound, mode, scale, augment, tank_capacity, tank_initial
         )
-        self.controller = baseline_controller(cfg, base.layout, bound)
+        self.controller = baseline_controller(cfg, inner.layout, bound, base)
         self.tanks = make_tanks(cfg, self.action_map)
         self.action_space = _unit_box((cfg.n_agents * cfg.dim,))
         per_agent = self.size + self.action_map.extra_obs(cfg.dim)
@@ -221,6 +226,7 @@ class ResidualVecEnv(_VecEnvWrapper):  # type: ignore[misc, valid-type]
     passive mode every observation, ``terminal_observation`` included, is the learner's
     [o_i, (u^base_i), (T_i / T_max)]; a finished copy's tanks are refilled after its terminal
     observation and its ``"tank"`` infos (the levels at the episode's end) are taken.
+    ``base``: as for :class:`ResidualParallelEnv`.
     """
 
     def __init__(
@@ -231,6 +237,7 @@ class ResidualVecEnv(_VecEnvWrapper):  # type: ignore[misc, valid-type]
         augment: bool = False,
         tank_capacity: float | None = None,
         tank_initial: float | None = None,
+        base: str = "paper",
     ) -> None:
         cfg, layout = venv.get_attr("config")[0], venv.get_attr("layout")[0]
         self.n_agents = cfg.n_agents
@@ -240,7 +247,7 @@ class ResidualVecEnv(_VecEnvWrapper):  # type: ignore[misc, valid-type]
         self.action_map = make_action_map(
             cfg, bound, mode, scale, augment, tank_capacity, tank_initial
         )
-        self.controller = baseline_controller(cfg, layout, bound)
+        self.controller = baseline_controller(cfg, layout, bound, base)
         self.tanks = make_tanks(cfg, self.action_map, venv.num_envs // self.n_agents)
         self.dim, self.size = cfg.dim, layout.size
         super().__init__(
