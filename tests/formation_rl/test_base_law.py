@@ -88,7 +88,7 @@ def test_every_training_route_and_the_augmented_observation_use_the_tuned_law(ce
 
 
 @pytest.mark.slow
-def test_load_run_policy_rebuilds_the_runs_base(tmp_path, tiny_train):
+def test_load_run_policy_rebuilds_the_runs_base(tmp_path, tiny_train, capsys):
     from formation_rl.policy import load_run_policy
 
     out = tmp_path / "tuned"
@@ -97,6 +97,11 @@ def test_load_run_policy_rebuilds_the_runs_base(tmp_path, tiny_train):
     assert (saved["base"], saved["zero_init"]) == ("tuned", True)
     assert info["status"] == "done"
     assert load_run_policy(out).controller.gains == TUNED
+    from formation_rl.cli import main
+
+    with pytest.raises(SystemExit):
+        main(["--resume", str(out), "--timesteps", "2048", "--base", "paper"])
+    assert "--base 'paper' conflicts with the resumed run" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("algo", ["ppo", "sac", "td3"])
