@@ -36,7 +36,8 @@ def base_gains(config, base: str = "paper") -> Gains:
 def baseline_controller(
     config, layout=None, bound: float | None = None, base: str | Gains = "paper"
 ) -> PassivityController:
-    """The paper's controller for ``config`` (an ``EnvConfig``), clipped to ±ū.
+    """The paper's controller u^base for ``config`` (an ``EnvConfig``) with the gains of
+    ``base``, clipped to ±ū.
 
     Args:
         config: the env configuration (agents, dimension, formation, gains' targets).
