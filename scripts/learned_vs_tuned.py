@@ -6,7 +6,8 @@ Every run and both baselines (``baselines.evaluate`` policies ``baseline`` and `
 the same ``--episodes`` episodes of the run's task and conditions, seeds ``--seed`` … (the
 benchmark's evaluation seeds by default). Printed as Markdown, one table per task × conditions:
 the two baselines' mean episode cost and terminations, then per run its base law (``--base``,
-``+ zero init`` with ``--zero-init``), seed, mean episode cost, terminations and its change
+``+ zero init`` with ``--zero-init``, then a non-default ``--local-reward`` β and the ``--hp``
+overrides), seed, mean episode cost, terminations and its change
 Δ = Σ_e c_e / Σ_e b_e − 1 against each baseline on the same episodes, with the 95%
 paired-bootstrap interval over episodes (baselines.statistics.relative_change).
 """
@@ -21,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from baselines.statistics import relative_change
-from formation_rl.config import EVAL_SEED, TrainConfig
+from formation_rl.config import EVAL_SEED, LOCAL_REWARD, TrainConfig
 from formation_rl.evaluation import evaluate_on
 from formation_rl.runs import RUN_JSON
 
@@ -51,9 +52,14 @@ def change(cost: np.ndarray, ref: np.ndarray) -> str:
 
 
 def label(cfg: TrainConfig) -> str:
-    """The run's configuration in the table: mode, base law and zero init."""
+    """The run's configuration in the table: mode, base law, zero init, a local-reward weight
+    other than the default and the ``--hp`` overrides."""
     base = f" on {cfg.base}" if cfg.mode != "pure" else ""
-    return f"{cfg.algo} {cfg.mode}{base}{' + zero init' if cfg.zero_init else ''}"
+    extra = [f"{k}={v}" for k, v in sorted(cfg.hparams.items())]
+    if not cfg.centralised and cfg.local_reward != LOCAL_REWARD:
+        extra.insert(0, f"β={cfg.local_reward:g}")
+    text = f"{cfg.algo} {cfg.mode}{base}{' + zero init' if cfg.zero_init else ''}"
+    return f"{text} ({', '.join(extra)})" if extra else text
 
 
 def report(runs: list[Path], episodes: int, seed: int) -> str:

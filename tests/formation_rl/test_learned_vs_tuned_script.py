@@ -32,7 +32,7 @@ def test_rows_are_the_baselines_and_the_run_on_the_same_episodes():
     assert float(paper_row[2]) == pytest.approx(paper.mean(), abs=5e-4)
     assert float(tuned_row[2]) == pytest.approx(tuned.mean(), abs=5e-4)
     assert paper_row[5].startswith(f"{paper.sum() / tuned.sum() - 1:+.1%} [")
-    run = _cells(text, "ppo residual on paper")
+    run = _cells(text, "ppo residual on paper (β=0)")  # saved before --local-reward: β = 0
     assert run[1] == "0"
     cost = float(run[2]) * 2  # the run's total over the two episodes (rounded mean)
     assert float(run[4].split("%")[0]) / 100 == pytest.approx(cost / paper.sum() - 1, abs=2e-3)
@@ -46,3 +46,28 @@ def test_bad_input_is_an_error_naming_it(tmp_path, capsys):
     assert capsys.readouterr().err.startswith(f"error: {tmp_path} is not a finished train.py run")
     assert script.main([str(tmp_path), "--episodes", "0"]) == 2
     assert "--episodes must be a positive integer" in capsys.readouterr().err
+
+
+def test_labels_tell_the_configurations_apart():
+    from formation_rl.config import TrainConfig
+
+    label = load_script("learned_vs_tuned").label
+    kw = dict(task="distance", conditions="hard")
+    names = [
+        label(TrainConfig(**kw)),
+        label(TrainConfig(**kw, base="tuned")),
+        label(TrainConfig(**kw, base="tuned", zero_init=True)),
+        label(TrainConfig(**kw, base="tuned", zero_init=True, local_reward=0.0)),
+        label(TrainConfig(**kw, base="tuned", zero_init=True, hparams={"gamma": 0.995})),
+        label(TrainConfig(**kw, mode="pure")),
+    ]
+    assert names[:3] == [
+        "ppo residual on paper",
+        "ppo residual on tuned",
+        "ppo residual on tuned + zero init",
+    ]
+    assert names[3:] == [
+        "ppo residual on tuned + zero init (β=0)",
+        "ppo residual on tuned + zero init (gamma=0.995)",
+        "ppo pure",
+    ]
