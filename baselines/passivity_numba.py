@@ -1,5 +1,5 @@
-"""The optional numba fast path of :func:`baselines.passivity.formation_force` (``pip install
-'formation-envs[fast]'``): u^f_i of every agent of a batch in one compiled call, slot by slot.
+"""The compiled path of :func:`baselines.passivity.formation_force`: u^f_i of every agent of a
+batch in one compiled call, slot by slot.
 
 The numpy code of :mod:`baselines.passivity` stays the reference: this module repeats each
 type's term operation by operation (no ``fastmath``, no FMA contraction), so the forces are the
@@ -10,9 +10,8 @@ entries do (so −0 + −0 gives +0, as in numpy). A slot's type is the argmax o
 field (an empty or failure-masked slot, all zeros, counts as type 0; its mask of 0 zeroes the
 term).
 
-Importing this module imports numba and loads (or, the first time, compiles) the kernel;
-:mod:`baselines.passivity` does so only when numba is installed and the backend is not forced
-to numpy (``$FORMATION_ENVS_BACKEND``, as the simulator's).
+Importing this module loads (or, the first time, compiles) the kernel; :mod:`baselines.passivity`
+does so on the first 2-D batch whose types all have their built-in term.
 """
 
 from __future__ import annotations

@@ -14,8 +14,6 @@ they are read-only views; write with :meth:`FormationSim.set_state`,
 
 from __future__ import annotations
 
-import os
-
 import numba
 import numpy as np
 
@@ -37,9 +35,6 @@ MEASURED_KEYS: tuple[str, ...] = (
     "min_distance",
     "min_constraint_distance",
 )
-#: formation_rl's optional numba kernels' switch (``numpy`` turns them off); the simulator has
-#: a single engine and does not read it.
-BACKEND_ENV = "FORMATION_ENVS_BACKEND"
 
 _all = np.logical_and.reduce  # x.all(axis=None), without the method's Python-level dispatch
 
@@ -60,12 +55,6 @@ def default_threads() -> int:
     """Threads of the fused pass for large batches: numba's (``$NUMBA_NUM_THREADS``, else the
     cores of the machine)."""
     return int(numba.config.NUMBA_NUM_THREADS)
-
-
-def numba_chosen() -> bool:
-    """Whether formation_rl's optional numba kernels run (``$FORMATION_ENVS_BACKEND`` not
-    ``numpy``); the simulator always runs its compiled pass."""
-    return os.environ.get(BACKEND_ENV, "auto") != "numpy"
 
 
 def check_threads(threads: object, name: str = "threads") -> int:
