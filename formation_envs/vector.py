@@ -45,9 +45,8 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from formation_envs import cost_shares_numba
 from formation_envs.config import EnvConfig, make_config
-from formation_envs.cost_shares import CostShares, check_local_weight
+from formation_envs.cost_shares import CostShares, agent_rewards, check_local_weight
 from formation_envs.engine import (
     RESET_OPTIONS,
     Engine,
@@ -364,13 +363,13 @@ class _SharedPolicyVecEnv(_BatchedTask):
         if self._shares is None:
             return np.repeat(res.rewards, self.n_agents)
         eng, sim = self.engine, self.engine.sim
-        with np.errstate(invalid="ignore", over="ignore"):
+        with np.errstate(invalid="ignore", over="ignore"):  # a frozen, broken copy: team reward
             step_reward = step_rewards(self.config, res.costs)
-        return cost_shares_numba.agent_rewards(
-            sim.qdot, sim.target_velocity, sim.masses, eng.applied_force,
-            self._shares.energy_shares(sim.q, sim.constraint_errors()),
-            self._shares.effort_weight, res.rewards, step_reward, self.local_reward,
-        ).reshape(-1)  # fmt: skip
+            terms = self._shares.terms(
+                sim.q, sim.qdot, sim.masses, sim.target_velocity, eng.applied_force,
+                sim.constraint_errors(),
+            )  # fmt: skip
+            return agent_rewards(res.rewards, step_reward, terms, self.local_reward).reshape(-1)
 
     def _info_dicts(self, info: dict[str, Array]) -> list[dict[str, Any]]:
         """Per sub-environment info dicts: copy c's engine infos for each of its agents."""

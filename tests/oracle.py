@@ -7,7 +7,6 @@ from __future__ import annotations
 import numpy as np
 
 from formation_envs.core import FormationSim, _Measured
-from formation_envs.cost_shares import agent_rewards
 from formation_envs.dynamics import ZOHCoefficients, closed_loop_hamiltonian, zoh_apply
 from formation_envs.engine import Engine
 
@@ -99,18 +98,6 @@ def reference_engine(config, num_envs: int, **kwargs) -> Engine:
         eng.perturb.backend = "numpy"
         eng.perturb._normal_draws = None
     return eng
-
-
-def numpy_agent_rewards(env, res) -> np.ndarray:
-    """``SharedPolicyVecEnv``'s per-agent rewards by numpy (:mod:`formation_envs.cost_shares`)."""
-    eng, sim = env.engine, env.engine.sim
-    with np.errstate(invalid="ignore", over="ignore"):
-        step_reward = -env.config.dt * res.costs
-        terms = env._shares.terms(
-            sim.q, sim.qdot, sim.masses, sim.target_velocity, eng.applied_force,
-            sim.constraint_errors(),
-        )  # fmt: skip
-        return agent_rewards(res.rewards, step_reward, terms, env.local_reward).reshape(-1)
 
 
 def assert_close(a: list[np.ndarray], b: list[np.ndarray], rtol: float = RTOL) -> None:

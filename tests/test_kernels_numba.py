@@ -11,7 +11,7 @@ import sys
 
 import numpy as np
 import pytest
-from oracle import NumpySim, assert_close, numpy_agent_rewards, reference_engine
+from oracle import NumpySim, assert_close, reference_engine
 from test_engine import record_run
 
 from formation_envs import TASKS, Bearing, Displacement, Distance, Formation
@@ -300,10 +300,10 @@ def test_compiled_actuators_equal_saturate(kind, dim, kernels):
     ("task", "formation"),
     [(t, None) for t in sorted(TASKS)] + [("distance", triangulated(5))],  # N = 4, 5
 )
-def test_compiled_agent_rewards_are_bit_identical(task, formation, kernels):
-    """SharedPolicyVecEnv's per-agent rewards (local_reward β = 0.7;
-    formation_envs.cost_shares_numba) equal the numpy reference's under "hard" (failures, frozen
-    costs) across autoresets, as do its observations."""
+def test_agent_rewards_match_the_numpy_reference_engine(task, formation, kernels):
+    """SharedPolicyVecEnv's per-agent rewards (local_reward β = 0.7, formation_envs.cost_shares)
+    on the compiled engine equal those on the numpy reference engine under "hard" (failures,
+    frozen costs) across autoresets, as do its observations."""
     out = {}
     for backend in ("numpy", "numba"):
         kw = {} if formation is None else {"formation": formation}
@@ -312,7 +312,6 @@ def test_compiled_agent_rewards_are_bit_identical(task, formation, kernels):
         )
         if backend == "numpy":
             env.engine = reference_engine(env.config, 4)
-            env._agent_rewards = lambda res, env=env: numpy_agent_rewards(env, res)
         rng = np.random.default_rng(0)
         rows = [env.reset()]
         for _ in range(20):
