@@ -419,6 +419,22 @@ def thread_rows(batches: list[int], seconds: float) -> dict[str, float]:
     return out
 
 
+#: Why a goal can be missed, read with the tables above (the page's own explanation).
+SHORTFALLS = (
+    "**Reading a shortfall.** On a loaded machine the threaded rows lose most: a second "
+    "thread that finds no free core makes the pass slower, not faster (the threads table), "
+    "and FormationVectorEnv runs the threaded pass from `PARALLEL_MIN_COPIES` copies on, so "
+    "its 1024 and 8192 rows carry that loss; VMAS at its default threads loses the same way, "
+    "which is why its 1-thread row is the fair peer. The numpy floor computes 8 numbers per "
+    "agent and no infos, against the 56-entry observation, H^cl, the errors, both distances "
+    "and the finiteness checks of every step here, and it has no Python around its step: the "
+    "distance to it at small batches is the Python of `Engine.step` and the dict layer "
+    '("Where the time goes"), at large ones the fused pass itself. The single env\'s '
+    "ratio to MPE2 is the least stable row: the two pure-Python steps slow down differently "
+    "under load, and what stands between it and the goal is the Python around the kernel "
+    "(the rest of `Engine.step` and the PettingZoo dict layer, against the compiled pass)."
+)
+
 #: torch's default intra-op thread count, read before any row changes it.
 TORCH_DEFAULT_THREADS: list[int] = []
 
@@ -561,7 +577,8 @@ def main(argv: list[str] | None = None) -> str:
         else ("simple_spread", "simple_formation")
     )
     backend = now.get("backend", "numpy")
-    single = [(f"formation_envs distance_v0 (PettingZoo), {backend} backend", now["single"])]
+    label = "" if now.get("single:numpy") is None else f", {backend} backend"
+    single = [(f"formation_envs distance_v0 (PettingZoo){label}", now["single"])]
     if now.get("single:numpy") is not None:
         single.insert(
             0, ("formation_envs distance_v0 (PettingZoo), numpy backend", now["single:numpy"])
@@ -610,9 +627,11 @@ def main(argv: list[str] | None = None) -> str:
     if crossover:
         th = now
         rows_t = []
-        kinds = [("", "numpy (thread pool)")]
-        if f"wall:numba:{crossover[0]}:1" in th:
-            kinds.append(("numba:", "numba (prange)"))
+        kinds = [
+            (prefix, label)
+            for prefix, label in (("", "numpy (thread pool, older versions)"), ("numba:", "numba"))
+            if f"wall:{prefix}{crossover[0]}:1" in th
+        ]
         for prefix, label in kinds:
             for b in crossover:
                 w1, wd = th[f"wall:{prefix}{b}:1"], th[f"wall:{prefix}{b}:default"]
@@ -817,17 +836,16 @@ def main(argv: list[str] | None = None) -> str:
     machine = (
         f"{platform.machine()}, {os.cpu_count()} logical CPUs, load average "
         f"{load_before:.2f} before / {load_after:.2f} after the run; {versions_txt}; "
-        f"formation_envs engines with {threads} thread(s) for large batches, default backend "
-        f"{backend}"
+        f"formation_envs engines with {threads} thread(s) for large batches"
     )
     report = "\n\n".join(
         [
             "## Single environments\n\n" + t1,
             "## Batched (distance task, N = 4)\n\nagent-steps/s = num_envs × N × steps/s.\n\n" + t2,
             "## Threads (FormationVectorEnv, distance task, this version)\n\n"
-            f"By default the numpy pass runs on threads from {_thread_min()} copies on and the "
-            f"numba kernel from {_thread_min('numba')} (below, one thread whatever `threads=` "
-            "says); this table forces the threaded pass at every size to find the crossover. "
+            f"By default the compiled pass runs on threads from {_thread_min('numba')} copies "
+            "on (below, one thread whatever `threads=` says); this table forces the threaded "
+            "pass at every size to find the crossover. "
             "CPU time counts every thread; on an idle machine the wall time of the threaded "
             "pass approaches its CPU time divided by the threads, on a loaded one the second "
             "core is often not free.\n\n" + t_threads,
@@ -838,7 +856,7 @@ def main(argv: list[str] | None = None) -> str:
             "Each part is timed on its own from a fresh state; the rest is the step's total "
             "minus the parts; the PettingZoo layer is the single env's step minus Engine.step "
             "at batch 1.\n\n" + t_b,
-            "## Goals\n\n" + t4,
+            "## Goals\n\n" + t4 + "\n\n" + SHORTFALLS,
             f"Machine: {machine}. Each number is the best of {args.repeats} rounds of "
             f"{args.seconds:g} s per row (wall clock)."
             + ("\n\n" + "\n".join(notes) if notes else ""),
