@@ -1,20 +1,19 @@
-"""The optional numba fast path of the fused pass (``backend="numba"``; ``pip install
-'formation-envs[fast]'``): every info quantity of :data:`~formation_envs.core.MEASURED_KEYS`
-and the observations of B copies in one compiled call, copy by copy (``prange`` over the
-copies from :data:`PARALLEL_MIN_COPIES` on, on ``threads`` threads).
+"""The compiled fused pass of :mod:`formation_envs.core`, the one engine of the step: every info
+quantity of :data:`~formation_envs.core.MEASURED_KEYS` and the observations of B copies in one
+compiled call, copy by copy (``prange`` over the copies from :data:`PARALLEL_MIN_COPIES` on, on
+``threads`` threads).
 
-The numpy code of :mod:`formation_envs.core` stays the reference: this module repeats its
-arithmetic operation by operation (no ``fastmath``, no FMA contraction), so the results are the
-same numbers bit for bit: squared norms summed as numpy's ``einsum`` sums them (2-D: x₀² + x₁²;
-3-D: (x₀² + x₂²) + x₁², its two-lane order), sums over agents and constraints in numpy's
-pairwise order (:func:`_pairwise`), float32 observations rounded from the same float64
-values (``tests/test_kernels_numba.py``). For H^cl = ½ Σ_i m_i |ξ_i|² + Σ_g w_g Σ |e|²
-(docs/theory.md §3), e per type (§2): displacement z − z*, distance |z|² − d*², bearing
-z/|z| − s*, angle cos θ − cos θ*, signed area ½ (q_j − q_i) × (q_k − q_i) − A*.
+The numpy formation and observation code is the tests' reference (``tests/oracle.py``, within
+round-off). This module keeps numpy's arithmetic order (no ``fastmath``, no FMA contraction):
+squared norms summed as numpy's ``einsum`` sums them (2-D: x₀² + x₁²; 3-D: (x₀² + x₂²) + x₁²,
+its two-lane order), sums over agents and constraints in numpy's pairwise order
+(:func:`_pairwise`), float32 observations rounded from the same float64 values
+(``tests/test_kernels_numba.py``). For H^cl = ½ Σ_i m_i |ξ_i|² + Σ_g w_g Σ |e|² (docs/theory.md
+§3), e per type (§2): displacement z − z*, distance |z|² − d*², bearing z/|z| − s*, angle cos θ
+− cos θ*, signed area ½ (q_j − q_i) × (q_k − q_i) − A*.
 
-Importing this module imports numba and loads (or, the first time, compiles) the kernels:
-:mod:`formation_envs.core` does so only when the numba backend is chosen. Compiled code is
-cached on disk (``cache=True``), so only the first process pays the compile time.
+Importing this module loads (or, the first time, compiles) the kernels; compiled code is
+cached on disk (:mod:`formation_envs.jit`), so only the first process pays the compile time.
 """
 
 from __future__ import annotations

@@ -7,8 +7,8 @@ are pure, batched functions; the equations are in the :mod:`formation_envs.condi
 docstring and docs/conditions.md. The observations, the actuators, the per-step gust and
 delay updates and the condition infos (the failed agents, the active constraints and the
 failure-aware values in one call, from the constraint errors of the simulator's fused pass)
-come from :mod:`formation_envs.perturbations_numba`; the numpy code here is the reference the
-tests compare them with (``backend="numpy"``).
+come from :mod:`formation_envs.perturbations_numba`; the numpy code here is the tests'
+reference (``tests/oracle.py`` sets ``backend="numpy"``) and observes a type the kernel lacks.
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ _TINY = 1e-12
 _sum, _max, _min = np.add.reduce, np.maximum.reduce, np.minimum.reduce
 _or, _and = np.logical_or.reduce, np.logical_and.reduce  # x.any(axis) / x.all(axis)
 
-_NUMBA = None  # formation_envs.perturbations_numba, once the numba backend asks for it
+_NUMBA = None  # formation_envs.perturbations_numba, imported on first use
 
 
 def _numba_kernels():
@@ -103,7 +103,7 @@ class Perturbations:
     ) -> None:
         self.cond: Conditions = config.conditions
         #: ``"numba"``: the compiled kernels of :mod:`formation_envs.perturbations_numba`;
-        #: ``"numpy"``: the numpy reference the tests compare them with (the same numbers)
+        #: ``"numpy"``: the numpy reference the tests compare them with (within round-off)
         self.backend = backend
         self.config = config
         self.builder = builder
@@ -307,8 +307,8 @@ class Perturbations:
 
     def observe(self, sim: FormationSim, steps: Array, dtype: type = np.float64) -> Array:
         """Observations (B, N, size) with delay, noise and failure masks applied, in ``dtype``
-        (computed in float64; with the numba backend by :mod:`formation_envs.perturbations_numba`,
-        the same numbers)."""
+        (computed in float64 by :mod:`formation_envs.perturbations_numba`; a type it lacks by
+        numpy)."""
         if self.backend == "numba" and self._observe_kernel:
             return self._observe_numba(sim, steps, dtype)
         return self._observe_numpy(sim, steps).astype(dtype, copy=False)

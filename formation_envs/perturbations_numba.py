@@ -1,21 +1,19 @@
-"""The optional numba fast path of the conditions (:mod:`formation_envs.perturbations`; the
-simulator's ``backend="numba"``, ``pip install 'formation-envs[fast]'``): the delayed, noisy,
-failure-masked observations of B copies (:func:`observe`), the per-step condition infos
+"""The compiled runtime of the conditions (:mod:`formation_envs.perturbations`): the delayed,
+noisy, failure-masked observations of B copies (:func:`observe`), the per-step condition infos
 (:func:`step_infos`: failed agents, active constraints, failed agent, saturation and the
 failure-aware infos of :func:`failure_infos`), the saturated, failure-zeroed forces
 (:func:`actuate`) and the gust, disturbance and delay-buffer update (:func:`advance`), each in
 one compiled call.
 
-The numpy code of :mod:`formation_envs.perturbations` stays the reference: this module repeats
-its arithmetic operation by operation (no ``fastmath``, no FMA contraction), so the results are
-the same numbers bit for bit (``tests/test_kernels_numba.py``). Per incidence row (observing
-agent a, others o1, o2): r1 = (q_o1 − q_a) + σ n, w1 = (q̇_o1 − q̇_a) + σ n′ (and r2, w2; a
-pair's noise is shared by every slot that measures it, "no member" adds 0), the slot error of
-the row's type from the noisy r1, r2 (docs/conditions.md), the slot zeroed (× 0) when one of
-the constraint's members has failed, the velocity error ξ_a = q̇_a − v* + σ n″ from the true
-velocity. Sums over a vector's d entries add left to right from 0.0, as numpy's reductions over
-fewer than 8 entries do; sums over agents and constraints in numpy's pairwise order and squared
-norms in ``einsum``'s (:mod:`formation_envs.kernels_numba`).
+The numpy code of :mod:`formation_envs.perturbations` is the tests' reference (within round-off,
+``tests/test_kernels_numba.py``); this module keeps its arithmetic order (no ``fastmath``). Per
+incidence row (observing agent a, others o1, o2): r1 = (q_o1 − q_a) + σ n, w1 = (q̇_o1 − q̇_a) +
+σ n′ (and r2, w2; a pair's noise is shared by every slot that measures it, "no member" adds 0),
+the slot error of the row's type from the noisy r1, r2 (docs/conditions.md), the slot zeroed (×
+0) when one of the constraint's members has failed, the velocity error ξ_a = q̇_a − v* + σ n″
+from the true velocity. Sums over a vector's d entries add left to right from 0.0, as numpy's
+reductions over fewer than 8 entries do; sums over agents and constraints in numpy's pairwise
+order and squared norms in ``einsum``'s (:mod:`formation_envs.kernels_numba`).
 """
 
 from __future__ import annotations
