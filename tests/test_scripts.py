@@ -42,7 +42,7 @@ def test_benchmark_reduced_with_before(tmp_path):
     assert "infos (H^cl, errors, distances) + observations" in report
     assert "PettingZoo dict layer" in report
     assert "--before HEAD" in text
-    assert "numba backend" in report and "| numba (prange) |" in report
+    assert "| numba | 64 |" in report  # the threads table: the compiled pass at 64 copies
 
 
 def test_benchmark_rejects_bad_arguments():
