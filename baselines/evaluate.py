@@ -202,6 +202,22 @@ def check_render_path(path: Path) -> None:
             ) from exc
 
 
+def episode_frames(env, policy, seed: int, max_frames: int = MAX_FRAMES) -> tuple[list, float]:
+    """At most about ``max_frames`` evenly spaced RGB frames of one episode of ``policy`` on a
+    ``render_mode="rgb_array"`` PettingZoo ``env`` (closed afterwards), and the simulated
+    seconds between two frames."""
+    stride = max(1, math.ceil(env.unwrapped.config.max_steps / max_frames))
+    obs, _ = env.reset(seed=seed)
+    frames, k = [env.render()], 0
+    while env.agents:
+        obs, *_ = env.step(policy(obs))
+        k += 1
+        if k % stride == 0 or not env.agents:
+            frames.append(env.render())
+    env.close()
+    return frames, stride * env.unwrapped.config.dt
+
+
 def render_episode(
     path: Path,
     task: str,
@@ -219,18 +235,9 @@ def render_episode(
     path = Path(path)
     check_render_path(path)
     env = make_env(task, preset, conditions, render_mode="rgb_array", **dict(env_kwargs or {}))
-    pol = load_policy(policy, env, allow_pickle)
-    stride = max(1, math.ceil(env.unwrapped.config.max_steps / MAX_FRAMES))
-    obs, _ = env.reset(seed=seed)
-    frames, k = [env.render()], 0
-    while env.agents:
-        obs, *_ = env.step(pol(obs))
-        k += 1
-        if k % stride == 0 or not env.agents:
-            frames.append(env.render())
-    env.close()
+    frames, frame_seconds = episode_frames(env, load_policy(policy, env, allow_pickle), seed)
     path.parent.mkdir(parents=True, exist_ok=True)
-    frame_ms = 1000.0 * stride * env.unwrapped.config.dt
+    frame_ms = 1000.0 * frame_seconds
     if path.suffix.lower() == ".gif":
         iio.imwrite(path, np.stack(frames), duration=max(frame_ms, 20.0), loop=0)
     else:

@@ -31,6 +31,7 @@ Both read the true state from the engine (``engine.sim``): they are not distribu
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -249,7 +250,7 @@ def check_exact(config) -> None:
         )
 
 
-class _FullState:
+class _FullState(ABC):
     """A centralised policy reading the engine's true state: a
     :class:`~baselines.rollout.BatchPolicy` (``bind(engine)``, ``obs (B, N, size) → forces``),
     also callable with a PettingZoo env's observation dict (it then reads that env's engine)."""
@@ -262,8 +263,9 @@ class _FullState:
     def bind(self, engine) -> None:
         self.engine = engine
 
+    @abstractmethod
     def forces(self, obs: Array) -> Array:
-        raise NotImplementedError
+        """Forces ``(B, N, d)`` of the bound engine's copies (the observations are not read)."""
 
     def __call__(self, obs):
         if isinstance(obs, dict):  # a PettingZoo env's step: its own engine, copy 0
@@ -281,7 +283,7 @@ class _FullState:
             raise RuntimeError(f"{type(self).__name__}.bind(engine) must come before a step")
         return self.forces(obs)
 
-    def reset(self, indices: Array) -> None:
+    def reset(self, indices: Array) -> None:  # noqa: B027 (a hook; most references keep no state)
         """Copies ``indices`` start an episode (nothing to clear by default)."""
 
 

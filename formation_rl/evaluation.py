@@ -53,6 +53,28 @@ def evaluate_on(policy: str, cfg: TrainConfig, episodes: int, seed: int = EVAL_S
     )
 
 
+def saved_config(run: Path) -> TrainConfig:
+    """The saved configuration of a run directory (ValueError naming it otherwise)."""
+    import json
+
+    from formation_rl.runs import RUN_JSON
+
+    path = Path(run) / RUN_JSON
+    try:
+        return TrainConfig.from_dict(json.loads(path.read_text())["config"])
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"{run} is not a finished train.py run ({path}: {exc})") from None
+
+
+def episode_scores(
+    policy: str, cfg: TrainConfig, episodes: int, seed: int = EVAL_SEED
+) -> tuple[np.ndarray, np.ndarray]:
+    """(episode costs, terminated flags) of ``policy`` on ``cfg``'s env, seeds seed, seed + 1, …
+    (:func:`evaluate_on`)."""
+    ms = evaluate_on(policy, cfg, episodes, seed)
+    return np.array([m.cost for m in ms]), np.array([m.terminated for m in ms])
+
+
 def compare(
     run_dir: Path,
     cfg: TrainConfig,

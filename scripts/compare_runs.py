@@ -24,26 +24,10 @@ import numpy as np
 
 from baselines.statistics import iqm, relative_change
 from formation_rl.config import EVAL_SEED, TrainConfig
-from formation_rl.evaluation import evaluate_on
-from formation_rl.runs import RUN_JSON
+from formation_rl.evaluation import episode_scores, saved_config
 
 #: Episodes per policy: one batch of the evaluator, as in docs/rl_benchmark.md.
 EPISODES = 32
-
-
-def run_config(run: Path) -> TrainConfig:
-    """The saved configuration of a run directory (ValueError naming it otherwise)."""
-    path = run / RUN_JSON
-    try:
-        return TrainConfig.from_dict(json.loads(path.read_text())["config"])
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise ValueError(f"{run} is not a finished train.py run ({path}: {exc})") from None
-
-
-def episodes_of(policy: str, cfg: TrainConfig, episodes: int, seed: int):
-    """(episode costs, terminated) of ``policy`` on ``cfg``'s env, seeds seed … ."""
-    ms = evaluate_on(policy, cfg, episodes, seed)
-    return np.array([m.cost for m in ms]), np.array([m.terminated for m in ms])
 
 
 def _env_key(cfg: TrainConfig) -> str:
@@ -53,15 +37,15 @@ def _env_key(cfg: TrainConfig) -> str:
 def compare(reference: list[Path], candidate: list[Path], episodes: int, seed: int) -> str:
     """The Markdown report (module docstring)."""
     runs = [*reference, *candidate]
-    cfgs = [run_config(r) for r in runs]
+    cfgs = [saved_config(r) for r in runs]
     keys = {_env_key(c) for c in cfgs}
     if len(keys) > 1:
         raise ValueError(f"the runs do not share one env (task, conditions, preset, args): {keys}")
     cfg = cfgs[0]
-    base, base_term = episodes_of("baseline", cfg, episodes, seed)
+    base, base_term = episode_scores("baseline", cfg, episodes, seed)
     costs, terms = {}, {}
     for run in runs:
-        costs[run], terms[run] = episodes_of(str(run), cfg, episodes, seed)
+        costs[run], terms[run] = episode_scores(str(run), cfg, episodes, seed)
     cond = cfg.conditions or "default"
     lines = [
         f"{cfg.task} / {cond}, {episodes} episodes, seeds {seed}…{seed + episodes - 1}",

@@ -23,26 +23,10 @@ import numpy as np
 
 from baselines.statistics import relative_change
 from formation_rl.config import EVAL_SEED, LOCAL_REWARD, TrainConfig
-from formation_rl.evaluation import evaluate_on
-from formation_rl.runs import RUN_JSON
+from formation_rl.evaluation import episode_scores, saved_config
 
 #: Episodes per policy: the benchmark's evaluation batch (docs/rl_benchmark.md).
 EPISODES = 32
-
-
-def run_config(run: Path) -> TrainConfig:
-    """The saved configuration of a run directory (ValueError naming it otherwise)."""
-    path = run / RUN_JSON
-    try:
-        return TrainConfig.from_dict(json.loads(path.read_text())["config"])
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise ValueError(f"{run} is not a finished train.py run ({path}: {exc})") from None
-
-
-def episodes_of(policy: str, cfg: TrainConfig, episodes: int, seed: int):
-    """(episode costs, terminations) of ``policy`` on ``cfg``'s env, seeds seed … ."""
-    ms = evaluate_on(policy, cfg, episodes, seed)
-    return np.array([m.cost for m in ms]), int(sum(m.terminated for m in ms))
 
 
 def change(cost: np.ndarray, ref: np.ndarray) -> str:
@@ -66,14 +50,16 @@ def report(runs: list[Path], episodes: int, seed: int) -> str:
     """The Markdown report (module docstring)."""
     groups: dict[tuple, list[tuple[Path, TrainConfig]]] = {}
     for run in runs:
-        cfg = run_config(run)
+        cfg = saved_config(run)
         key = (cfg.task, cfg.conditions, cfg.preset, json.dumps(cfg.env_kwargs, sort_keys=True))
         groups.setdefault(key, []).append((run, cfg))
     lines: list[str] = []
     for group in groups.values():
         cfg = group[0][1]
-        paper, paper_term = episodes_of("baseline", cfg, episodes, seed)
-        tuned, tuned_term = episodes_of("tuned", cfg, episodes, seed)
+        paper, paper_term = episode_scores("baseline", cfg, episodes, seed)
+        paper_term = int(paper_term.sum())
+        tuned, tuned_term = episode_scores("tuned", cfg, episodes, seed)
+        tuned_term = int(tuned_term.sum())
         lines += [
             f"### {cfg.task} / {cfg.conditions or 'default'}, {episodes} episodes, seeds "
             f"{seed}…{seed + episodes - 1}",
@@ -87,7 +73,8 @@ def report(runs: list[Path], episodes: int, seed: int) -> str:
             f"| {change(tuned, paper)} | — |",
         ]
         for run, c in sorted(group, key=lambda rc: (label(rc[1]), rc[1].seed)):
-            cost, term = episodes_of(str(run), c, episodes, seed)
+            cost, ended = episode_scores(str(run), c, episodes, seed)
+            term = int(ended.sum())
             lines.append(
                 f"| {label(c)} | {c.seed} | {cost.mean():.3f} | {term} "
                 f"| {change(cost, paper)} | {change(cost, tuned)} |"

@@ -22,6 +22,10 @@ from pathlib import Path
 
 import numpy as np
 
+from baselines import PassivityController
+from baselines.evaluate import episode_frames
+from formation_envs.env import FormationParallelEnv
+
 #: (task, preset) drawn, in the README's order.
 EPISODES: tuple[tuple[str, str], ...] = (
     ("displacement", "paper"),
@@ -30,27 +34,6 @@ EPISODES: tuple[tuple[str, str], ...] = (
     ("angle", "paper"),
     ("heterogeneous", "paper"),
 )
-
-
-def episode_frames(task: str, preset: str, frames: int) -> tuple[list[np.ndarray], float]:
-    """About ``frames`` evenly spaced RGB frames of one baseline episode, and the simulated
-    seconds between two frames."""
-    from baselines import PassivityController
-    from formation_envs.env import FormationParallelEnv
-
-    env = FormationParallelEnv(task, preset=preset, render_mode="rgb_array")
-    controller = PassivityController(env)
-    stride = max(1, math.ceil(env.config.max_steps / frames))
-    obs, _ = env.reset(seed=0)
-    out, k = [env.render()], 0
-    while env.agents:
-        obs, *_ = env.step(controller(obs))
-        k += 1
-        if k % stride == 0 or not env.agents:
-            out.append(env.render())
-    dt = stride * env.config.dt
-    env.close()
-    return out, dt
 
 
 def write_gif(path: Path, frames: list[np.ndarray], frame_seconds: float, size: int) -> None:
@@ -82,7 +65,8 @@ def main(argv: list[str] | None = None) -> None:
     if args.out.exists() and not args.out.is_dir():
         p.error(f"--out {args.out} is a file, not a folder")
     for task, preset in EPISODES:
-        frames, seconds = episode_frames(task, preset, args.frames)
+        env = FormationParallelEnv(task, preset=preset, render_mode="rgb_array")
+        frames, seconds = episode_frames(env, PassivityController(env), 0, args.frames)
         path = args.out / f"{task}.gif"
         write_gif(path, frames, seconds / args.speed, args.size)
         kb = path.stat().st_size / 1024
