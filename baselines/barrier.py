@@ -10,6 +10,11 @@ approach, −b min(ṙ, 0) n_ij with ṙ = n_ijᵀ(q̇_i − q̇_j), only dissip
 loop, V = H^cl + Σ_pairs Φ is non-increasing in continuous time, so every pair keeps
 r(t) ≥ r_min(V(0)) (:meth:`Barrier.min_distance`).
 
+Decentralised, agent i computes its barrier force from its own observation: the neighbour
+slots of an env built with ``neighbours=k`` (:meth:`Barrier.observed_force`), which equals the
+all-pairs force while every agent within R is among i's k nearest and the sensing radius ρ ≥ R.
+An actuator budget serves the barrier first (:func:`serve_first`).
+
 Functions are batched over leading axes; relative vectors are ``(..., d)``.
 """
 
@@ -19,6 +24,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+
+from formation_envs.observation import ObservationLayout
 
 Array = np.ndarray
 
@@ -118,6 +125,55 @@ class Barrier:
         f[..., np.arange(n), np.arange(n), :] = 0.0
         return f.sum(axis=-2)
 
+    def observed_force(self, layout: ObservationLayout, obs: Array) -> Array:
+        """Agent i's barrier force from its observation ``(..., size)`` → ``(..., d)``: the sum
+        over its neighbour slots (r = q_j − q_i, w = q̇_j − q̇_i) of :meth:`pair_force`."""
+        if not layout.neighbours:
+            raise ValueError(
+                "the barrier senses other agents through the observation's neighbour slots: "
+                "build the env with neighbours=k (k ≥ 1; formation_envs.config)"
+            )
+        f = layout.unpack_neighbours(np.asarray(obs, dtype=float))
+        push = self.pair_force(-f["r"], -f["w"]) * f["mask"]
+        return push.sum(axis=-2)
+
+    def check_sensing(self, sensing_radius: float) -> None:
+        """ValueError unless the env senses every agent within R (ρ ≥ R)."""
+        if sensing_radius < self.range:
+            raise ValueError(
+                f"sensing_radius {sensing_radius:g} m is below the barrier range R = "
+                f"{self.range:g} m: agents inside R would go unsensed (build the env with "
+                f"sensing_radius ≥ {self.range:g})"
+            )
+
+    def max_stable_dt(
+        self, r: float, mass: float = 1.0, velocity_damping: float = 1.0, closing: bool = False
+    ) -> float:
+        """The largest stable hold dt of one pair at distance r (docs/theory.md §11): the held
+        barrier is a spring κ(r) on the pair's relative coordinate, damped by D^t (each agent's
+        velocity term) and, while ``closing``, by the approach damping b. With K = 2κ/m and
+        C = (2b + D^t)/m the sampled loop is stable iff dt < min(2C/K, 2/C)."""
+        c = (2.0 * self.damping * closing + velocity_damping) / mass
+        kappa = float(self.stiffness(r))
+        k = 2.0 * kappa / mass
+        return min(2.0 * c / k if k > 0 else math.inf, 2.0 / c if c > 0 else math.inf)
+
+    def sampled_radius(
+        self, dt: float, mass: float = 1.0, velocity_damping: float = 1.0, closing: bool = False
+    ) -> float:
+        """r_s: below this distance the held barrier of a pair is unstable at ``dt``
+        (:meth:`max_stable_dt` < dt; κ decreases with r on (r_c, R)); r_c if it never is."""
+        lo, hi = self.radius, self.range
+        if self.max_stable_dt(lo + 1e-12 * (hi - lo), mass, velocity_damping, closing) >= dt:
+            return lo
+        for _ in range(100):
+            mid = 0.5 * (lo + hi)
+            if self.max_stable_dt(mid, mass, velocity_damping, closing) >= dt:
+                hi = mid
+            else:
+                lo = mid
+        return hi
+
     def min_distance(self, energy: float) -> float:
         """r_min(V) = r_c + 1/(√(2V/k) + 1/(R − r_c)): the closest two agents can come while
         V = H^cl + ΣΦ ≤ ``energy`` (Φ ≤ V for every pair)."""
@@ -127,3 +183,37 @@ class Barrier:
         return self.radius + 1.0 / (
             math.sqrt(2.0 * v / self.gain) + 1.0 / (self.range - self.radius)
         )
+
+
+def serve_first(
+    priority: Array, rest: Array, bound: float, limit: float | None = None, kind: str = "norm"
+) -> Array:
+    """u = c·p + s·x for forces ``(..., d)``: the priority force p scaled by the largest
+    c ∈ [0, 1] that fits the budget, then the rest x by the largest s ∈ [0, 1] that keeps the sum
+    in it. The budget is the box |u_c| ≤ ``bound`` and, when ``limit`` is given, the actuator's
+    |u| ≤ L (``kind="norm"``) or |u_c| ≤ L (``"box"``)."""
+    p, x = np.asarray(priority, dtype=float), np.asarray(rest, dtype=float)
+    box = bound if limit is None or kind != "box" else min(bound, limit)
+    big = np.max(np.abs(p), axis=-1, keepdims=True)
+    c = np.minimum(1.0, np.divide(box, big, out=np.ones_like(big), where=big > 0))
+    if limit is not None and kind == "norm":
+        norm = np.sqrt(np.sum(p * p, axis=-1, keepdims=True))
+        c = np.minimum(c, np.divide(limit, norm, out=np.ones_like(norm), where=norm > 0))
+    p = c * p
+    # the box: s |x_c| ≤ box − sign(x_c) p_c per component (≥ 0, as |p_c| ≤ box)
+    room = box - np.sign(x) * p
+    ax = np.abs(x)
+    per = np.divide(room, ax, out=np.full_like(ax, np.inf), where=ax > 0)
+    s = np.minimum(1.0, np.min(per, axis=-1, keepdims=True))
+    if limit is not None and kind == "norm":  # |p + s x|² ≤ L²: the larger root of the quadratic
+        a = np.sum(x * x, axis=-1, keepdims=True)
+        b = np.sum(p * x, axis=-1, keepdims=True)
+        cc = np.minimum(np.sum(p * p, axis=-1, keepdims=True) - limit * limit, 0.0)
+        root = np.divide(
+            -b + np.sqrt(np.maximum(b * b - a * cc, 0.0)),
+            a,
+            out=np.full_like(a, np.inf),
+            where=a > 0,
+        )
+        s = np.minimum(s, root)
+    return p + np.maximum(s, 0.0) * x

@@ -48,6 +48,7 @@ from baselines.optimal import ExactLQR, LinearisedLQR
 from baselines.passivity import PassivityController
 from baselines.rollout import rollout
 from baselines.tuned import tuned_controller
+from formation_envs.config import COLLISION_RULES
 from formation_envs.seeding import check_seed
 from formation_envs.tasks import TASKS
 
@@ -62,6 +63,8 @@ MAX_FRAMES = 150
 POLICIES: dict[str, Callable[[Any], Any]] = {
     # the paper's controller, clipped to the action space so any condition's bounds hold
     "baseline": lambda env: PassivityController(env, saturate=True),
+    # the paper's law with the collision barrier (docs/theory.md §11; needs neighbours=k)
+    "barrier": lambda env: PassivityController(env, saturate=True, barrier=True),
     # the same law with the gains tuned for the env's task and benchmark conditions
     "tuned": tuned_controller,
     # centralised full-state references (docs/references.md): exact on displacement/nominal
@@ -275,6 +278,19 @@ def _parser() -> argparse.ArgumentParser:
         help="benchmark condition names passed as conditions= (default: none given)",
     )
     p.add_argument("--dt", type=float, default=None, help="control period (default: env's)")
+    p.add_argument(
+        "--collisions",
+        choices=COLLISION_RULES,
+        default=None,
+        help="which pairs closer than the collision radius end an episode (default: the env's, "
+        "'constrained'; 'any' with --policy barrier)",
+    )
+    p.add_argument(
+        "--neighbours",
+        default=None,
+        help="nearest-agent slots per observation, a number or 'all' (default 0; 'all' with "
+        "--policy barrier)",
+    )
     p.add_argument("--max-steps", type=int, default=None, help="episode length in steps")
     p.add_argument(
         "--out",
@@ -298,15 +314,31 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def _neighbours(value: str | None) -> int | str | None:
+    """``--neighbours``: an integer, ``"all"`` or None (the env checks the range)."""
+    if value is None or value == "all":
+        return value
+    try:
+        return int(value)
+    except ValueError:
+        return value  # make_config names it
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """CLI entry point (``formation-evaluate``)."""
     parser = _parser()
     args = parser.parse_args(argv)
     tasks = list(TASKS) if args.task == ["all"] else list(args.task)
     preset = None if args.preset == "random" else args.preset
-    env_kwargs = {
-        k: v for k, v in (("dt", args.dt), ("max_steps", args.max_steps)) if v is not None
-    }
+    given = (
+        ("dt", args.dt),
+        ("max_steps", args.max_steps),
+        ("collisions", args.collisions),
+        ("neighbours", _neighbours(args.neighbours)),
+    )
+    env_kwargs = {k: v for k, v in given if v is not None}
+    if args.policy == "barrier":  # the barrier senses every agent; any collision counts
+        env_kwargs = {"collisions": "any", "neighbours": "all", **env_kwargs}
     conditions: list[str | None] = args.conditions or [None]
     groups = [(t, c) for t in tasks for c in conditions]
 

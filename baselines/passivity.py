@@ -33,6 +33,7 @@ from collections.abc import Callable, Mapping
 
 import numpy as np
 
+from baselines.barrier import Barrier, serve_first
 from baselines.gains import DAMPING_GAIN, Gains
 from baselines.stability import max_stable_dt, warn_if_unstable
 from formation_envs.constraints import REGISTRY
@@ -156,6 +157,11 @@ class PassivityController:
         clip: clip each force component to the agent's action space (default True).
         saturate: the former name of ``clip`` (overrides it when given).
         printed_sign: use the paper's printed −D^r v* in eq. (uv) (wrong; for the erratum demo).
+        barrier: add the collision barrier of docs/theory.md §11 (``True``: the default
+            :class:`~baselines.barrier.Barrier`, or a ``Barrier``), sensed through the env's
+            neighbour slots (``neighbours=k``). The barrier's force is served first: it is
+            scaled to fit the action space and the actuator limit, and the paper's law gets
+            what is left (so with a barrier every force is inside the space, ``clip`` or not).
     """
 
     def __init__(
@@ -166,6 +172,7 @@ class PassivityController:
         clip: bool = True,
         saturate: bool | None = None,
         printed_sign: bool = False,
+        barrier: Barrier | bool | None = None,
     ) -> None:
         base = getattr(env, "unwrapped", env)
         # vector envs (formation_envs.vector) name the per-agent space agent_action_space
@@ -183,6 +190,7 @@ class PassivityController:
             gains,
             clip if saturate is None else saturate,
             printed_sign,
+            barrier,
         )
 
     @classmethod
@@ -193,12 +201,12 @@ class PassivityController:
         *,
         clip: bool = True,
         printed_sign: bool = False,
+        barrier: Barrier | bool | None = None,
     ) -> PassivityController:
         """The controller of the plant ``config`` (an :class:`~formation_envs.config.EnvConfig`):
         agents ``agent_0 …``, the observation layout of ``config.formation`` and the action
         space ±``config.max_force`` of every env form built from it."""
         from formation_envs.config import EnvConfig
-        from formation_envs.observation import ObservationBuilder
 
         if not isinstance(config, EnvConfig):
             raise ValueError(
@@ -209,16 +217,17 @@ class PassivityController:
         bound = np.full((n, d), float(np.float32(config.max_force)))
         self._setup(
             config,
-            ObservationBuilder(config.formation).layout,
+            config.layout,
             [f"agent_{i}" for i in range(n)],
             (-bound, bound),
             gains,
             clip,
             printed_sign,
+            barrier,
         )
         return self
 
-    def _setup(self, cfg, layout, agents, bounds, gains, clip, printed_sign) -> None:
+    def _setup(self, cfg, layout, agents, bounds, gains, clip, printed_sign, barrier) -> None:
         self.layout: ObservationLayout = layout
         self.gains = Gains() if gains is None else gains
         if not isinstance(self.gains, Gains):
@@ -247,6 +256,13 @@ class PassivityController:
         self.action_scale: float | None = (
             1.0 / float(cfg.max_force) if getattr(cfg, "normalize_actions", False) else None
         )
+        self.barrier: Barrier | None = _resolve_barrier(barrier, cfg, layout)
+        cond = getattr(cfg, "conditions", None)
+        #: the actuator limit L and its kind the barrier is served first from (None: no limit)
+        self._limit = (
+            getattr(cond, "force_limit", None),
+            getattr(cond, "force_limit_kind", "norm"),
+        )
         warn_if_unstable(cfg, self.gains)
 
     def max_stable_dt(self) -> float:
@@ -266,25 +282,45 @@ class PassivityController:
             raise ValueError(
                 f"observations must be shaped (..., {n}, {self.layout.size}), got {obs.shape}"
             )
+        barrier = self.barrier is not None
         if friction is None and obs.size and self.gains.k_f == 1.0 and _kernel_applies(self.layout):
             from baselines import passivity_numba  # the same numbers in one compiled pass
 
             if self._tables is None:  # once per controller: its layout and gains are fixed
                 self._tables = _cached_tables(self.layout, self.gains)
-            return passivity_numba.control(
+            u = passivity_numba.control(
                 obs, self._tables, self.layout.velocity_error.start, self._nominal_drive,
-                self.gains.D_t, self.action_scale, self.bounds,
+                self.gains.D_t, None if barrier else self.action_scale,
+                None if barrier else self.bounds,
             )  # fmt: skip
+            return self._with_barrier(obs, u) if barrier else u
         fr = self.friction if friction is None else friction
         u = velocity_force(
             self.layout, obs, self.gains, fr, self.target_velocity, printed_sign=self.printed_sign
         )
         u = u + formation_force(self.layout, obs, self.gains)
+        return self._finish(obs, u)
+
+    def _finish(self, obs: Array, u: Array, index: Array | None = None) -> Array:
+        """The law's force ``u`` (N) as actions: the barrier served first (when on), scaled
+        to the env's action units, clipped to the action space (when ``clip``)."""
+        if self.barrier is not None:
+            return self._with_barrier(obs, u)
         if self.action_scale is not None:  # the env's actions are u / max_force
             u = u * self.action_scale
         if self.bounds is not None:
-            u = np.clip(u, *self.bounds)
+            lo, hi = self.bounds if index is None else (b[index] for b in self.bounds)
+            u = np.clip(u, lo, hi)
         return u
+
+    def _with_barrier(self, obs: Array, u: Array) -> Array:
+        """serve_first(barrier force, law force) within ±max_force and the actuator limit."""
+        cfg = self._config
+        limit, kind = self._limit
+        u = serve_first(
+            self.barrier.observed_force(self.layout, obs), u, float(cfg.max_force), limit, kind
+        )
+        return u * self.action_scale if self.action_scale is not None else u
 
     def __call__(self, observations: dict[str, Array]) -> dict[str, Array]:
         """Forces ``{agent: (d,) float32}`` for the agents of ``observations`` (``{agent:
@@ -301,10 +337,7 @@ class PassivityController:
             printed_sign=self.printed_sign,
         )
         u = u + formation_force(self.layout, obs, self.gains)
-        if self.action_scale is not None:  # the env's actions are u / max_force
-            u = u * self.action_scale
-        if self.bounds is not None:
-            u = np.clip(u, self.bounds[0][index], self.bounds[1][index])
+        u = self._finish(obs, u, index)
         return {a: u[k].astype(np.float32) for k, a in enumerate(names)}
 
     def _stack(self, observations: dict[str, Array]) -> tuple[list[str], Array, Array]:
@@ -335,3 +368,24 @@ class PassivityController:
             bad = [names[k] for k in np.flatnonzero(~np.isfinite(obs).all(axis=1))]
             raise ValueError(f"observations of {bad} are not finite (NaN or inf)")
         return names, np.array([self._index[a] for a in names], dtype=np.intp), obs
+
+
+def _resolve_barrier(
+    barrier: Barrier | bool | None, cfg, layout: ObservationLayout
+) -> Barrier | None:
+    """The controller's :class:`Barrier` (None: off); ValueError when the env cannot sense it."""
+    if barrier is None or barrier is False:
+        return None
+    if barrier is True:
+        barrier = Barrier(radius=float(cfg.collision_radius))
+    if not isinstance(barrier, Barrier):
+        raise ValueError(
+            f"barrier must be True, False or a baselines.barrier.Barrier, got {barrier!r}"
+        )
+    if not layout.neighbours:
+        raise ValueError(
+            "barrier=… needs the env's neighbour slots: build the env with neighbours=k "
+            "(k ≥ 1, e.g. N − 1) so that every agent senses the agents near it"
+        )
+    barrier.check_sensing(float(cfg.sensing_radius))
+    return barrier

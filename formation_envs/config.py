@@ -75,6 +75,13 @@ DEFAULT_REWARD_SCALE = 1.0
 #: 10 × the paper baseline's largest per-step cost on the benchmark's episodes of every task,
 #: nominal and "hard" (tests/test_reward.py), so the baseline's episodes never end on it.
 DEFAULT_DIVERGENCE_COST = 1000.0
+#: Which agents end the episode by coming closer than ``collision_radius`` (``collisions=``):
+#: ``"constrained"`` agents sharing a constraint (where bearings and angles become undefined;
+#: the v0 default), ``"any"`` every two agents.
+COLLISION_RULES = ("constrained", "any")
+#: Default sensing radius ρ of the neighbour slots (m): twice the default barrier range
+#: (``baselines.barrier.Barrier``), so that every agent the barrier acts on is sensed.
+DEFAULT_SENSING_RADIUS = 1.0
 
 _ARRAY_FIELDS = ("initial_positions", "target_velocity", "masses", "friction")
 
@@ -117,6 +124,9 @@ class EnvConfig:
     reward: str = "cost"
     reward_scale: float | None = None  # s of reward="log", else None
     divergence_cost: float | None = None  # C of reward="log", else None
+    collisions: str = "constrained"  # COLLISION_RULES
+    neighbours: int = 0  # k nearest-agent slots in every observation
+    sensing_radius: float = DEFAULT_SENSING_RADIUS  # ρ of the neighbour slots (m)
 
     def __post_init__(self) -> None:
         for name in _ARRAY_FIELDS:
@@ -146,8 +156,13 @@ class EnvConfig:
     @cached_property
     def layout(self) -> ObservationLayout:
         """Named slices of an agent's observation (d, slots for the largest degree, the type
-        one-hot's width)."""
-        return ObservationLayout.for_formation(self.formation)
+        one-hot's width, the neighbour slots)."""
+        return ObservationLayout.for_formation(self.formation, self.neighbours)
+
+    @property
+    def collision_key(self) -> str:
+        """The info whose value below ``collision_radius`` ends the episode."""
+        return "min_distance" if self.collisions == "any" else "min_constraint_distance"
 
 
 @contextmanager
@@ -269,6 +284,9 @@ _BASE_KEYWORDS = (
     "reward",
     "reward_scale",
     "divergence_cost",
+    "collisions",
+    "neighbours",
+    "sensing_radius",
 )
 
 
@@ -296,6 +314,9 @@ def make_config(
     reward: str = "cost",
     reward_scale: float | None = None,
     divergence_cost: float | None = None,
+    collisions: str = "constrained",
+    neighbours: int | str = 0,
+    sensing_radius: float = DEFAULT_SENSING_RADIUS,
     **condition_options: Any,
 ) -> EnvConfig:
     """Resolve the env's keyword arguments into a validated :class:`EnvConfig`.
@@ -306,6 +327,10 @@ def make_config(
     ``reward`` (:data:`REWARDS`) is the training reward: ``"cost"`` (the honest −dt · c_k) or
     ``"log"`` (−dt · log(1 + min(c_k, C) / s), ending once c_k > C, with s = ``reward_scale``
     and C = ``divergence_cost``; docs/theory.md §12).
+    ``collisions`` (:data:`COLLISION_RULES`): which pairs closer than ``collision_radius`` end
+    the episode. ``neighbours`` k ≥ 0 (``"all"``: N − 1) appends the k nearest agents within
+    ``sensing_radius`` to every observation (``formation_envs.observation``; what the collision
+    barrier senses).
     """
     unknown = sorted(set(condition_options) - set(CONDITION_FIELDS))
     if unknown:
@@ -380,6 +405,9 @@ def make_config(
     _check_magnitude("dt", dt, " s")
     _check_magnitude("effort_weight", effort_weight)
     reward, reward_scale, divergence_cost = check_reward(reward, reward_scale, divergence_cost)
+    collisions, neighbours, sensing_radius = check_proximity(
+        collisions, neighbours, sensing_radius, n
+    )
     if max_steps is None:
         max_steps = _default_max_steps(example.horizon, dt)
     max_steps = _check_max_steps(max_steps, steps_name)
@@ -430,11 +458,47 @@ def make_config(
         reward=reward,
         reward_scale=reward_scale,
         divergence_cost=divergence_cost,
+        collisions=collisions,
+        neighbours=neighbours,
+        sensing_radius=sensing_radius,
     )
     _check_plant_and_start(config)
     if initial_positions is None:  # random starts: fail now, not at the first reset()
         sample_start(config, np.random.default_rng(0))
     return config
+
+
+def check_proximity(
+    collisions: Any, neighbours: Any, sensing_radius: Any, n_agents: int
+) -> tuple[str, int, float]:
+    """``(collisions, k, ρ)`` validated: a rule of :data:`COLLISION_RULES`, 0 ≤ k ≤ N − 1
+    (``"all"``: N − 1) and a positive sensing radius (+inf allowed: every agent is sensed)."""
+    if not isinstance(collisions, str):
+        raise ArgumentTypeError(f"collisions must be one of {COLLISION_RULES}, got {collisions!r}")
+    if collisions not in COLLISION_RULES:
+        raise UnknownNameError(
+            f"unknown collisions rule {collisions!r}{did_you_mean(collisions, COLLISION_RULES)}; "
+            f"choose from {COLLISION_RULES}"
+        )
+    if neighbours == "all":
+        neighbours = n_agents - 1
+    if isinstance(neighbours, bool) or not isinstance(neighbours, int | np.integer):
+        raise ArgumentTypeError(f"neighbours must be an integer ≥ 0 or 'all', got {neighbours!r}")
+    if not 0 <= neighbours <= n_agents - 1:
+        raise ConfigError(
+            f"neighbours must lie in 0..{n_agents - 1} (the other agents of this "
+            f"{n_agents}-agent formation), got {neighbours}"
+        )
+    if isinstance(sensing_radius, bool) or not isinstance(
+        sensing_radius, int | float | np.integer | np.floating
+    ):
+        raise ArgumentTypeError(
+            f"sensing_radius must be a number of metres, got {sensing_radius!r}"
+        )
+    rho = float(sensing_radius)
+    if not rho > 0:  # also NaN
+        raise ConfigError(f"sensing_radius must be > 0 (m), got {sensing_radius!r}")
+    return collisions, int(neighbours), rho
 
 
 def check_reward(

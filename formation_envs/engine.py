@@ -22,6 +22,7 @@ from formation_envs.constraints import einsum
 from formation_envs.core import FormationSim
 from formation_envs.errors import ActionError, ConfigError, ResetNeededError, did_you_mean
 from formation_envs.perturbations import Perturbations
+from formation_envs.proximity import closest_pairs, neighbour_block
 from formation_envs.seeding import check_seed
 
 Array = np.ndarray
@@ -92,6 +93,8 @@ INFO_KEYS: tuple[str, ...] = (
     "min_distance",
     "min_constraint_distance",
     "control_effort",
+    "closest_i",
+    "closest_j",
 )
 
 
@@ -242,6 +245,7 @@ class Engine:
         self._all_started = False
         cond = config.conditions
         self.perturb = None if cond.is_nominal else Perturbations(config, self.sim.obs_builder, b)
+        self._removes = cond.fails and cond.failure.mode == "removed"
 
     # ------------------------------------------------------------------ reset
     def seed(self, seed: int | None, index: int) -> None:
@@ -275,6 +279,8 @@ class Engine:
         else:
             self.perturb.reset(idx, self.rngs, self.sim)
             obs = self.perturb.observe(self.sim, self.steps, np.float32)[idx]
+        if cfg.neighbours:
+            obs = self._sense(obs, idx)
         self._check_start(obs, idx, "initial_positions" if initial_positions is not None else None)
         if not self._all_started:  # after the check: a refused start is no episode
             self.started[idx] = True
@@ -373,12 +379,15 @@ class Engine:
         else:
             with np.errstate(over="ignore"):  # a finite float64 state can overflow float32
                 infos = self.infos(effort)
-                obs = self.observations()  # with conditions: delayed, noisy, failure-masked
+                obs = self.perturb.observe(sim, self.steps, np.float32)  # delayed, noisy, masked
+        if cfg.neighbours:
+            obs = self._sense(obs)
+        collided = cfg.collision_key
         hamiltonian = infos["hamiltonian"]
         cost = hamiltonian + cfg.effort_weight * effort  # c_k, the per-step cost
         if all_finite and _all(np.isfinite(cost)) and self._obs_finite(obs):
             # the usual case: every copy is finite, no masking needed (same numbers)
-            terminated = infos["min_constraint_distance"] < cfg.collision_radius
+            terminated = infos[collided] < cfg.collision_radius
         else:
             if finite is None:
                 finite = np.ones(self.num_envs, dtype=bool)
@@ -389,7 +398,7 @@ class Engine:
                 # freeze it too, so the infos are those of the last finite state
                 sim.set_state(q_prev[~finite], qdot_prev[~finite], ~finite)
                 infos = self.infos(effort)
-            terminated = (infos["min_constraint_distance"] < cfg.collision_radius) | ~finite
+            terminated = (infos[collided] < cfg.collision_radius) | ~finite
         if cfg.reward == "cost":
             self.worst_cost, rewards = episode_rewards(
                 cost, self.worst_cost, self.steps, terminated, cfg.max_steps, cfg.dt
@@ -414,6 +423,31 @@ class Engine:
         out["control_effort"] = np.zeros(self.num_envs) if effort is None else effort
         if self.perturb is not None:  # failure-aware values, plus the conditions' own keys
             self.perturb.update_infos(out, sim, self.steps, self.saturated)
+        _, i, j = closest_pairs(sim.q, self._present())
+        out["closest_i"], out["closest_j"] = i.astype(float), j.astype(float)
+        return out
+
+    def _present(self, idx: Array | None = None) -> Array | None:
+        """(B, N) bool: the agents physically present (all but removed failed agents), or None
+        when every agent always is."""
+        if not self._removes:
+            return None
+        present = ~self.perturb.failed(self.steps)
+        return present if idx is None else present[idx]
+
+    def _sense(self, obs: Array, idx: Array | None = None) -> Array:
+        """``obs`` with the neighbour slots appended (:func:`~formation_envs.proximity.
+        neighbour_block`, exact and undelayed: proximity sensing is not subject to the
+        conditions' noise and delay)."""
+        cfg, sim = self.config, self.sim
+        q, qdot = (sim.q, sim.qdot) if idx is None else (sim.q[idx], sim.qdot[idx])
+        block = neighbour_block(q, qdot, cfg.neighbours, cfg.sensing_radius, self._present(idx))
+        out = np.empty((*obs.shape[:-1], self.layout.size), dtype=obs.dtype)
+        out[..., : obs.shape[-1]] = obs
+        with np.errstate(over="ignore"):
+            out[..., obs.shape[-1] :] = block.reshape(*obs.shape[:-1], -1)
+        if self._removes:  # a removed agent observes nothing
+            out[~self._present(idx)] = 0.0
         return out
 
     def _obs_finite(self, obs: Array) -> bool:
@@ -425,8 +459,10 @@ class Engine:
     def observations(self) -> Array:
         """What the agents observe now, ``(B, N, obs_size)`` float32 (noise: the last draw)."""
         if self.perturb is None:
-            return self.sim.observations(np.float32)  # built in float32 directly (H4)
-        return self.perturb.observe(self.sim, self.steps, np.float32)
+            obs = self.sim.observations(np.float32)  # built in float32 directly (H4)
+        else:
+            obs = self.perturb.observe(self.sim, self.steps, np.float32)
+        return self._sense(obs) if self.config.neighbours else obs
 
 
 class SingleEngineView:

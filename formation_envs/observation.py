@@ -20,6 +20,11 @@ Vector of agent i = ``[ξ_i (d) | slot_0 | … | slot_{K−1}]`` with ξ_i = q̇
     r2, w2     d, d   the same for the second other member (three-member types, else 0)
     =========  =====  ===========================================================
 
+With neighbour sensing (``neighbours=k``, docs/theory.md §11) the vector ends with k more slots
+``[mask (1) | r (d) | w (d)]``: the k nearest other agents within the sensing radius, nearest
+first, r = q_j − q_i and w = q̇_j − q̇_i (:func:`formation_envs.proximity.neighbour_block`), whether
+or not they share a constraint with i.
+
 For an angle the "others" are (b, c) when i is the vertex, and (vertex, the remaining member)
 otherwise. Edge constraints put the other endpoint j in r1. Each type's module defines its
 target and error fields (``observed_by``, ``slot_error``); the table lists the original four.
@@ -64,8 +69,11 @@ class ObservationLayout:
     dim: int
     max_degree: int
     n_kinds: int = BASE_KIND_COLUMNS
+    neighbours: int = 0
 
     def __post_init__(self) -> None:
+        if self.neighbours < 0:
+            raise ValueError(f"neighbours must be ≥ 0, got {self.neighbours}")
         if not BASE_KIND_COLUMNS <= self.n_kinds <= len(KINDS):
             raise ValueError(
                 f"n_kinds must lie in {BASE_KIND_COLUMNS}..{len(KINDS)} "
@@ -73,10 +81,16 @@ class ObservationLayout:
             )
 
     @classmethod
-    def for_formation(cls, formation: Formation) -> ObservationLayout:
-        """The layout of ``formation``'s observations (module docstring)."""
+    def for_formation(cls, formation: Formation, neighbours: int = 0) -> ObservationLayout:
+        """The layout of ``formation``'s observations with ``neighbours`` nearest-agent slots
+        (module docstring)."""
         last = max(KINDS.index(k) for k in formation.kinds)
-        return cls(formation.dim, int(formation.degrees.max()), max(BASE_KIND_COLUMNS, last + 1))
+        return cls(
+            formation.dim,
+            int(formation.degrees.max()),
+            max(BASE_KIND_COLUMNS, last + 1),
+            neighbours,
+        )
 
     @property
     def kinds(self) -> tuple[str, ...]:
@@ -106,11 +120,36 @@ class ObservationLayout:
 
     @cached_property
     def slots(self) -> slice:
-        return slice(self.dim, self.size)
+        """The constraint slots."""
+        return slice(self.dim, self.dim + self.max_degree * self.slot_size)
+
+    @cached_property
+    def neighbour_size(self) -> int:
+        """Width of one neighbour slot: mask, r, w."""
+        return 1 + 2 * self.dim
+
+    @cached_property
+    def neighbour_slots(self) -> slice:
+        """The neighbour slots (empty without neighbour sensing)."""
+        return slice(self.slots.stop, self.size)
 
     @cached_property
     def size(self) -> int:
-        return self.dim + self.max_degree * self.slot_size
+        return self.dim + self.max_degree * self.slot_size + self.neighbours * self.neighbour_size
+
+    def without_neighbours(self) -> ObservationLayout:
+        """The same layout without neighbour slots (what the compiled pass assembles)."""
+        return ObservationLayout(self.dim, self.max_degree, self.n_kinds)
+
+    def unpack_neighbours(self, obs: Array) -> dict[str, Array]:
+        """The neighbour slots of ``obs`` (..., size): ``mask`` (..., k, 1), ``r``, ``w``
+        (..., k, d)."""
+        obs = np.asarray(obs)
+        block = obs[..., self.neighbour_slots].reshape(
+            *obs.shape[:-1], self.neighbours, self.neighbour_size
+        )
+        d = self.dim
+        return {"mask": block[..., :1], "r": block[..., 1 : 1 + d], "w": block[..., 1 + d :]}
 
     def slot(self, k: int) -> slice:
         start = self.dim + k * self.slot_size

@@ -34,10 +34,15 @@ def base_gains(config, base: str = "paper") -> Gains:
 
 
 def baseline_controller(
-    config, layout=None, bound: float | None = None, base: str | Gains = "paper"
+    config,
+    layout=None,
+    bound: float | None = None,
+    base: str | Gains = "paper",
+    barrier: bool = False,
 ) -> PassivityController:
     """The paper's controller u^base for ``config`` (an ``EnvConfig``) with the gains of
-    ``base``, clipped to ±ū.
+    ``base``, clipped to ±ū; ``barrier``: with the collision barrier served first
+    (docs/theory.md §11; ``config`` must have neighbour slots).
 
     Args:
         config: the env configuration (agents, dimension, formation, gains' targets).
@@ -48,9 +53,7 @@ def baseline_controller(
     """
     gains = base if isinstance(base, Gains) else base_gains(config, base)
     if layout is None:
-        from formation_envs.observation import ObservationBuilder
-
-        layout = ObservationBuilder(config.formation).layout
+        layout = config.layout
     bound = float(config.max_force) if bound is None else float(bound)
     n, d = config.n_agents, config.dim
     box = spaces.Box(-bound, bound, (d,), np.float32)
@@ -60,4 +63,4 @@ def baseline_controller(
         possible_agents=[f"agent_{i}" for i in range(n)],
         action_space=lambda agent: box,
     )
-    return PassivityController(source, gains, saturate=True)
+    return PassivityController(source, gains, saturate=True, barrier=barrier)

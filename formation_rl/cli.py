@@ -50,6 +50,7 @@ CONFIG_FLAGS: tuple[tuple[str, str, Any], ...] = (
     ("--augment", "augment", False),
     ("--base", "base", "paper"),
     ("--zero-init", "zero_init", False),
+    ("--barrier", "barrier", False),
     ("--stagger", "stagger", None),
     ("--residual-scale", "residual_scale", None),
     ("--tank-capacity", "tank_capacity", None),
@@ -139,6 +140,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="gains of the baseline u^base the residual and passive modes add their action to: "
         "the paper's, or those tuned for the task and conditions (baselines.tuned; default: "
         "paper)",
+    )
+    p.add_argument(
+        "--barrier",
+        action="store_true",
+        default=None,
+        help="add the collision barrier (docs/theory.md §11) to the law the residual and passive "
+        "modes rest on; the envs end episodes at a collision of any two agents and give every "
+        "agent neighbour slots",
     )
     p.add_argument(
         "--zero-init",

@@ -83,6 +83,11 @@ LOCAL_REWARD = 0.5
 #: ``--reward``: pure RL learns from the bounded ``"log"`` reward; residual and passive runs keep
 #: the honest ``"cost"`` they were always trained on. Evaluations always measure the honest cost.
 MODE_REWARDS = {"pure": "log", "residual": "cost", "passive": "cost"}
+#: The env options of a ``--barrier`` run (unless ``env_kwargs`` sets them): episodes end at a
+#: collision of any two agents, and every agent senses up to BARRIER_NEIGHBOURS others.
+BARRIER_ENV = ("collisions", "neighbours")
+#: Neighbour slots of a ``--barrier`` run: all other agents up to this many (nearest first).
+BARRIER_NEIGHBOURS = 6
 
 
 @dataclass
@@ -100,6 +105,7 @@ class TrainConfig:
     augment: bool = False
     base: str = "paper"  # the gains of u^base (formation_rl.baseline.BASES)
     zero_init: bool = False  # the policy's mean action starts at 0 (algorithms.zero_action_output)
+    barrier: bool = False  # u^base with the collision barrier (docs/theory.md §11)
     stagger: bool | None = None  # None: True with parameter sharing
     residual_scale: float | None = None
     tank_capacity: float | None = None
@@ -190,6 +196,18 @@ class TrainConfig:
             check_reward(self.reward)
         except ValueError as exc:
             raise ValueError(f"--reward: {exc}") from None
+        if not isinstance(self.barrier, bool):
+            raise ValueError(f"--barrier must be true or false, got {self.barrier!r}")
+        if self.barrier:
+            if self.mode == "pure":
+                raise ValueError(
+                    "--barrier adds the collision barrier to the law the residual rests on: "
+                    "it needs --mode residual or passive"
+                )
+            self.env_kwargs = {"collisions": "any", **self.env_kwargs}
+            if "neighbours" not in self.env_kwargs:  # all others, up to BARRIER_NEIGHBOURS
+                n = self.env_config().n_agents
+                self.env_kwargs["neighbours"] = min(n - 1, BARRIER_NEIGHBOURS)
         check_hparams(self.algo, self.hparams)
         env = self.env_config()
         try:

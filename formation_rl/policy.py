@@ -229,7 +229,9 @@ def load_run_policy(
         vecnorm=vecnorm,
         action_map=amap,
         centralised=cfg.centralised,
-        controller=baseline_controller(config, layout, amap.bound, cfg.base_gains()),
+        controller=baseline_controller(
+            config, layout, amap.bound, cfg.base_gains(), barrier=cfg.barrier
+        ),
         n_agents=config.n_agents,
         dim=config.dim,
         obs_size=layout.size,

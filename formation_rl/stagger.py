@@ -39,11 +39,11 @@ class StaggeredStarts(_VecEnvWrapper):  # type: ignore[misc, valid-type]
     ``base``: the gains of the law that plays the first φ_c steps (``"paper"``/``"tuned"``,
     :func:`~formation_rl.baseline.base_gains`)."""
 
-    def __init__(self, venv, base: str = "paper") -> None:
+    def __init__(self, venv, base: str = "paper", barrier: bool = False) -> None:
         if not hasattr(venv, "engine") or not hasattr(venv, "num_copies"):
             raise TypeError("StaggeredStarts wraps a SharedPolicyVecEnv (it needs its engine)")
         super().__init__(venv)
-        self.controller = baseline_controller(venv.config, venv.layout, base=base)
+        self.controller = baseline_controller(venv.config, venv.layout, base=base, barrier=barrier)
         self.phases = start_phases(venv.num_copies, venv.config.max_steps)
 
     def reset(self) -> Array:

@@ -38,6 +38,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from formation_rl import artifacts, curves, runs
 from formation_rl.algorithms import algo_class, get_algorithm, model_kwargs, zero_action_output
 from formation_rl.config import (
+    BARRIER_ENV,
     ENV_SEED_STRIDE,
     EVAL_SEED,
     REWARD_CLIP,
@@ -84,6 +85,7 @@ def make_base_env(cfg: TrainConfig):
                 cfg.augment,
                 *tank,
                 base=cfg.base,
+                barrier=cfg.barrier,
             )
 
         return VecMonitor(DummyVecEnv([make_one for _ in range(cfg.n_envs)]))
@@ -91,12 +93,13 @@ def make_base_env(cfg: TrainConfig):
 
     shared = SharedPolicyVecEnv(cfg.task, cfg.n_envs, local_reward=cfg.local_reward, **kw)
     return ResidualVecEnv(
-        StaggeredStarts(shared, cfg.base) if cfg.stagger else shared,
+        StaggeredStarts(shared, cfg.base, cfg.barrier) if cfg.stagger else shared,
         cfg.mode,
         cfg.residual_scale,
         cfg.augment,
         *tank,
         base=cfg.base,
+        barrier=cfg.barrier,
     )
 
 
@@ -530,13 +533,14 @@ def _tuned_reference(cfg: TrainConfig) -> dict[str, str]:
     (:mod:`baselines.tuned`): the law a learner must beat, beside the paper's."""
     from baselines.tuned import tuned_gains
 
-    if cfg.preset is not None or cfg.env_kwargs:
-        return {}  # the gains were tuned on the benchmark's random starts and episode length
+    refs = {"paper baseline + barrier": "barrier"} if cfg.barrier else {}
+    if cfg.preset is not None or set(cfg.env_kwargs) - (set(BARRIER_ENV) if cfg.barrier else set()):
+        return refs  # the gains were tuned on the benchmark's random starts and episode length
     try:
         tuned_gains(cfg.task, cfg.conditions or "nominal")
     except ValueError:
-        return {}
-    return {"tuned baseline": "tuned"}
+        return refs
+    return {"tuned baseline": "tuned", **refs}
 
 
 def _finish(tr: Trainer, info: dict[str, Any], evaluate: bool) -> None:

@@ -56,6 +56,8 @@ class ResidualParallelEnv(BaseParallelWrapper):
         mode, scale, augment, tank_capacity, tank_initial: see :func:`make_action_map`.
         base: the gains of u^base, ``"paper"`` or ``"tuned"``
             (:func:`~formation_rl.baseline.base_gains`).
+        barrier: u^base with the collision barrier (docs/theory.md §11; the env needs
+            neighbour slots, ``neighbours=k``).
     """
 
     def __init__(
@@ -67,6 +69,7 @@ class ResidualParallelEnv(BaseParallelWrapper):
         tank_capacity: float | None = None,
         tank_initial: float | None = None,
         base: str = "paper",
+        barrier: bool = False,
     ) -> None:
         super().__init__(env)
         inner = env.unwrapped
@@ -75,7 +78,7 @@ class ResidualParallelEnv(BaseParallelWrapper):
         self.action_map = make_action_map(
             cfg, bound, mode, scale, augment, tank_capacity, tank_initial
         )
-        self.controller = baseline_controller(cfg, inner.layout, bound, base)
+        self.controller = baseline_controller(cfg, inner.layout, bound, base, barrier)
         self.tanks = make_tanks(cfg, self.action_map)
         self.size = inner.layout.size
         act = _unit_box((cfg.dim,))
@@ -160,6 +163,7 @@ class ResidualGymWrapper(gym.Wrapper):
         tank_capacity: float | None = None,
         tank_initial: float | None = None,
         base: str = "paper",
+        barrier: bool = False,
     ) -> None:
         super().__init__(env)
         inner = env.unwrapped
@@ -169,7 +173,7 @@ class ResidualGymWrapper(gym.Wrapper):
         self.action_map = make_action_map(
             cfg, bound, mode, scale, augment, tank_capacity, tank_initial
         )
-        self.controller = baseline_controller(cfg, inner.layout, bound, base)
+        self.controller = baseline_controller(cfg, inner.layout, bound, base, barrier)
         self.tanks = make_tanks(cfg, self.action_map)
         self.action_space = _unit_box((cfg.n_agents * cfg.dim,))
         per_agent = self.size + self.action_map.extra_obs(cfg.dim)
@@ -238,6 +242,7 @@ class ResidualVecEnv(_VecEnvWrapper):  # type: ignore[misc, valid-type]
         tank_capacity: float | None = None,
         tank_initial: float | None = None,
         base: str = "paper",
+        barrier: bool = False,
     ) -> None:
         cfg, layout = venv.get_attr("config")[0], venv.get_attr("layout")[0]
         self.n_agents = cfg.n_agents
@@ -247,7 +252,7 @@ class ResidualVecEnv(_VecEnvWrapper):  # type: ignore[misc, valid-type]
         self.action_map = make_action_map(
             cfg, bound, mode, scale, augment, tank_capacity, tank_initial
         )
-        self.controller = baseline_controller(cfg, layout, bound, base)
+        self.controller = baseline_controller(cfg, layout, bound, base, barrier)
         self.tanks = make_tanks(cfg, self.action_map, venv.num_envs // self.n_agents)
         self.dim, self.size = cfg.dim, layout.size
         super().__init__(

@@ -171,3 +171,145 @@ def test_adversarial_starts_never_break_the_bound(dim, seed):
     q, _, value = _closed_loop_with_barrier(formation, q0, qdot0, v, B, 4.0)
     assert np.all(np.diff(value) <= 1e-9 * value[0])
     assert _closest(q).min() >= B.min_distance(value[0]) - 1e-9
+
+
+# ------------------------------------------------------------------ the barrier controller
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+from hypothesis.extra.numpy import arrays  # noqa: E402
+
+from baselines.barrier import serve_first  # noqa: E402
+from baselines.passivity import PassivityController  # noqa: E402
+from baselines.rollout import rollout  # noqa: E402
+from formation_envs.config import make_config  # noqa: E402
+from formation_envs.tasks import TASKS  # noqa: E402
+
+forces = arrays(float, (6, 2), elements=st.floats(-50, 50))
+
+
+@settings(max_examples=300, deadline=None)
+@given(p=forces, x=forces, limit=st.sampled_from([None, 0.5, 2.0, 30.0]),
+       kind=st.sampled_from(["norm", "box"]))  # fmt: skip
+def test_serve_first_keeps_the_budget_and_serves_the_priority_first(p, x, limit, kind):
+    bound = 10.0
+    u = serve_first(p, x, bound, limit, kind)
+    eps = 1e-9
+    assert np.all(np.abs(u) <= bound + eps)
+    if limit is not None:
+        size = np.linalg.norm(u, axis=-1) if kind == "norm" else np.abs(u).max(axis=-1)
+        assert np.all(size <= limit + eps)
+    # the priority part: p itself where p fits, else p scaled down (same direction); the rest
+    # is s·x with s ∈ [0, 1]; a sum inside the budget is returned unchanged
+    box = bound if limit is None or kind == "norm" else min(bound, limit)
+    fits = np.abs(p).max(axis=-1) <= box
+    if limit is not None and kind == "norm":
+        fits &= np.linalg.norm(p, axis=-1) <= limit
+    total = p + x
+    inside = np.abs(total).max(axis=-1) <= box
+    if limit is not None and kind == "norm":
+        inside &= np.linalg.norm(total, axis=-1) <= limit
+    np.testing.assert_allclose(u[inside & fits], total[inside & fits], atol=1e-12)
+    rest = u[fits] - p[fits]
+    xs = x[fits]
+    s = np.einsum("ki,ki->k", rest, xs) / np.maximum(np.einsum("ki,ki->k", xs, xs), 1e-300)
+    np.testing.assert_allclose(rest, s[:, None] * xs, atol=1e-9)
+    assert np.all((s >= -1e-12) & (s <= 1 + 1e-12))
+
+
+def test_the_barrier_needs_neighbour_slots_and_enough_sensing_range():
+    with pytest.raises(ValueError, match="neighbours=k"):
+        PassivityController.from_config(make_config("distance"), barrier=True)
+    with pytest.raises(ValueError, match="below the barrier range"):
+        PassivityController.from_config(
+            make_config("distance", neighbours=3, sensing_radius=0.3), barrier=True
+        )
+    with pytest.raises(ValueError, match="barrier must be"):
+        PassivityController.from_config(make_config("distance", neighbours=3), barrier="yes")
+
+
+@pytest.mark.parametrize("task", sorted(TASKS))
+def test_the_observed_barrier_force_is_the_all_pairs_force(task):
+    """From its own neighbour slots each agent computes exactly its share of Barrier.forces,
+    the centralised all-pairs force (every agent sensed: k = N − 1, ρ ≥ R)."""
+    cfg = make_config(task, neighbours="all", collisions="any", start_noise=0.6)
+    from formation_envs.engine import Engine
+
+    eng = Engine(cfg, 16)
+    for b in range(16):
+        eng.seed(b, b)
+    obs = eng.reset().astype(float)
+    rng = np.random.default_rng(0)
+    eng.sim.set_state(eng.sim.q * 0.3, rng.normal(size=eng.sim.qdot.shape))  # pairs in range
+    obs = eng.observations().astype(float)
+    local = B.observed_force(cfg.layout, obs)
+    central = B.forces(eng.sim.q, eng.sim.qdot)
+    assert np.abs(central).max() > 0.1  # some pairs are inside the range
+    np.testing.assert_allclose(local, central, rtol=1e-5, atol=1e-5)  # float32 observations
+
+
+def _episodes(task, seeds, conditions=None, **kw):
+    cfg = make_config(task, conditions=conditions, collisions="any", neighbours="all", **kw)
+    ctrl = PassivityController.from_config(cfg, barrier=True)
+    return cfg, rollout(cfg, ctrl, seeds, record_states=True)
+
+
+def _check_bound(traces, barrier):
+    """No collision of any pair, and every pair beyond r_min(V(0)), V = H^cl + ΣΦ."""
+    for tr in traces:
+        assert not tr.terminated, f"seed {tr.seed} collided"
+        q = np.asarray(tr.positions)
+        v0 = tr.series("hamiltonian")[0] + float(barrier.energy(q[0]))
+        assert tr.series("min_distance").min() >= barrier.min_distance(v0), f"seed {tr.seed}"
+
+
+@pytest.mark.parametrize("task", sorted(TASKS))
+def test_the_barrier_baseline_keeps_every_pair_apart_from_random_starts(task):
+    _, traces = _episodes(task, range(64))
+    _check_bound(traces, B)
+
+
+@pytest.mark.parametrize(("task", "dim"), [("displacement", 3), ("distance", 3), ("bearing", 3),
+                                           ("distance", 2), ("angle", 2)])  # fmt: skip
+def test_the_barrier_baseline_keeps_lattice_formations_apart(task, dim):
+    _, traces = _episodes(task, range(16), n_agents=7, dim=dim)
+    _check_bound(traces, B)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", sorted(TASKS))
+def test_the_barrier_baseline_keeps_every_pair_apart_from_1000_starts(task):
+    _, traces = _episodes(task, range(2_000_000, 2_001_000))
+    _check_bound(traces, B)
+
+
+def test_without_the_barrier_the_same_starts_collide():
+    """The check above can fail: the paper's law alone collides on some of these starts."""
+    hits = 0
+    for task in ("distance", "angle", "heterogeneous"):
+        cfg = make_config(task, collisions="any")
+        traces = rollout(cfg, PassivityController.from_config(cfg), range(64))
+        hits += sum(t.terminated for t in traces)
+    assert hits > 0
+
+
+@pytest.mark.parametrize("closing", [False, True])
+def test_the_sampled_barrier_limit_matches_the_held_loops_eigenvalues(closing):
+    """The pair's relative coordinate x under the held barrier spring and damping: x_{k+1} from
+    the exact hold of ẍ = −K x_k − C ẋ_k; stable (spectral radius < 1) iff dt < max_stable_dt."""
+    rng = np.random.default_rng(2)
+    for _ in range(200):
+        r, m, dt_ = rng.uniform(0.06, 0.49), rng.uniform(0.5, 2.0), rng.uniform(0.005, 0.2)
+        dmp = rng.uniform(0.0, 3.0)
+        k = 2 * float(B.stiffness(r)) / m
+        c = (2 * B.damping * closing + dmp) / m
+        a = np.array([[1 - k * dt_**2 / 2, dt_ - c * dt_**2 / 2], [-k * dt_, 1 - c * dt_]])
+        rho = np.abs(np.linalg.eigvals(a)).max()
+        limit = B.max_stable_dt(r, m, dmp, closing)
+        if abs(dt_ - limit) > 1e-6 * limit:
+            assert (rho < 1) == (dt_ < limit), (r, m, dt_, dmp, rho, limit)
+    r_s = B.sampled_radius(0.05, 1.0, 1.0, closing)
+    assert (
+        B.max_stable_dt(r_s * 1.001, closing=closing)
+        >= 0.05
+        > B.max_stable_dt(r_s * 0.999, closing=closing)
+    )

@@ -296,6 +296,11 @@ def keyword_value(name: str, task: str, n: int, d: int, ref: np.ndarray):
             ),
         ),
         "render_mode": st.sampled_from([None, "rgb_array", "ansi"]),
+        "collisions": st.sampled_from(["constrained", "any", "all", None]),
+        "neighbours": st.one_of(st.integers(-1, n), st.sampled_from([1.0, "2", True])),
+        "sensing_radius": st.one_of(
+            positive(1e-3, 5.0), st.sampled_from([0.0, -1.0, float("inf"), float("nan"), "1"])
+        ),
     }[name]
 
 
