@@ -365,7 +365,7 @@ class Engine:
             finite = sim.is_finite()
             sim.set_state(q_prev[~finite], qdot_prev[~finite], ~finite)
         if pert is not None:
-            pert.advance(sim, self.rngs)
+            pert.advance(sim)
         if pert is None:  # compiled: no numpy warnings to silence
             sim.measure(np.float32)
             infos = self.infos(effort)

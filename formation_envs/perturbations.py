@@ -25,6 +25,7 @@ from formation_envs.dynamics import closed_loop_hamiltonian
 from formation_envs.formation import Formation
 from formation_envs.kernels_numba import KIND_CODES
 from formation_envs.observation import ObservationBuilder
+from formation_envs.seeding import stream_key, stream_normals
 
 if TYPE_CHECKING:  # config imports conditions; keep the runtime free of import cycles
     from formation_envs.config import EnvConfig
@@ -93,9 +94,10 @@ class Perturbations:
     """Per-copy state of the conditions for B copies, driven by the Engine.
 
     Draws come only from the copies' own RNGs (``Engine.rngs``): at reset, in this order after
-    the random start, plant masses, plant friction, failure agent, failure time, initial gusts,
-    observation noise; at every step one vectorised draw per copy (gust increments, then
-    observation noise). Options that are off draw nothing.
+    the random start, plant masses, plant friction, failure agent, failure time and the key of
+    the copy's counter-based stream (:func:`~formation_envs.seeding.stream_normals`), whose
+    step 0 gives the initial gusts and the first observation noise and whose step t the gust
+    increments and observation noise of step t. Options that are off draw nothing.
     """
 
     def __init__(
@@ -134,6 +136,8 @@ class Perturbations:
         self._noise = np.zeros((b, self._noise_size))
         # every step's draws land in one buffer, row k from copy k's own stream (no list)
         self._draws = np.empty((b, self._gust_size + self._noise_size))
+        self._keys = np.zeros(b, dtype=np.uint64)  # each copy's stream key for the episode
+        self._count = np.zeros(b, dtype=np.int64)  # each copy's step in its stream
         # pair noise with a zero row P ("no member", the r2 of an edge), filled per step
         self._pair_noise = np.zeros((b, 2, p + 1, d))
         # delay: ring buffer of the last k + 1 states, shared head index
@@ -186,11 +190,6 @@ class Perturbations:
         self._no_failed = np.zeros((1, self.n), dtype=bool)
         self._no_field = np.empty((0, self.n, self.d))  # the numba advance's "no such output"
         self._pair_tables: tuple[Array, Array, Array] | None = None  # the numba infos' pairs
-        self._normal_draws = None  # the numba backend's compiled per-copy normal draws
-        if self.backend == "numba":
-            from formation_envs.rng_numba import NormalDraws
-
-            self._normal_draws = NormalDraws()
 
     # ---------------------------------------------------------------- reset
     def reset(self, idx: Array, rngs: Sequence[np.random.Generator], sim: FormationSim) -> None:
@@ -208,10 +207,16 @@ class Perturbations:
                 horizon = cfg.max_steps * cfg.dt
                 t = rng.uniform(*FAILURE_WINDOW) * horizon if f.time is None else f.time
                 self.fail_step[k] = min(math.ceil(t / cfg.dt - 1e-9), cfg.max_steps - 1)
-            if self._gust_size:
-                self.gust[k] = cond.gust_std * rng.standard_normal((n, self.d))
-            if self._noise_size:
-                self._noise[k] = rng.standard_normal(self._noise_size)
+            if self._draws.shape[1]:
+                self._keys[k] = stream_key(rng)
+        if self._draws.shape[1]:  # step 0 of each copy's stream: initial gusts, first noise
+            self._count[idx] = 0
+            first = np.empty((len(idx), self._draws.shape[1]))
+            stream_normals(self._keys[idx], self._count[idx], first)
+            g = self._gust_size
+            if g:
+                self.gust[idx] = cond.gust_std * first[:, :g].reshape(len(idx), n, self.d)
+            self._noise[idx] = first[:, g:]
         self._failed_cache = self._active_cache = self._masked_cache = None
         if cond.disturbed:
             self.disturbance[idx] = self.wind + self.gust[idx]
@@ -256,14 +261,13 @@ class Perturbations:
             sat = sat & ~failed
         return applied, sat
 
-    def advance(self, sim: FormationSim, rngs: Sequence[np.random.Generator]) -> None:
+    def advance(self, sim: FormationSim) -> None:
         """After a plant step: gust OU update, delay buffer push, fresh observation noise."""
         cond = self.cond
         draws = self._draws
-        if self._gust_size + self._noise_size:
-            if self._normal_draws is None or not self._normal_draws.fill(rngs, draws):
-                for k, rng in enumerate(rngs):  # one draw per copy, from its own stream
-                    rng.standard_normal(out=draws[k])
+        if draws.shape[1]:
+            self._count += 1
+            stream_normals(self._keys, self._count, draws)
             self._noise = draws[:, self._gust_size :]
         if self.backend == "numba":
             self._advance_numba(sim, draws)

@@ -91,12 +91,11 @@ class NumpySim(FormationSim):
 
 def reference_engine(config, num_envs: int, **kwargs) -> Engine:
     """An :class:`Engine` that runs the numpy reference everywhere: :class:`NumpySim` and the
-    conditions' numpy path (numpy's own normal draws)."""
+    conditions' numpy path (the same counter-based draws)."""
     eng = Engine(config, num_envs, **kwargs)
     eng.sim.__class__ = NumpySim
     if eng.perturb is not None:
         eng.perturb.backend = "numpy"
-        eng.perturb._normal_draws = None
     return eng
 
 

@@ -125,3 +125,52 @@ def test_evaluate_cli_rejects_a_seed_out_of_range(capsys, argv):
     assert exc.value.code == 2
     err = capsys.readouterr().err
     assert "error: --seed" in err and "Traceback" not in err
+
+
+# ------------------------------------------------------------------ the counter-based stream
+
+
+def _stream(keys, counters, m):
+    from formation_envs.seeding import stream_normals
+
+    out = np.empty((len(keys), m))
+    stream_normals(np.asarray(keys, dtype=np.uint64), np.asarray(counters, dtype=np.int64), out)
+    return out
+
+
+def test_stream_normals_have_standard_normal_statistics():
+    """400,000 draws over 100 keys × 400 steps: mean 0, variance 1, no correlation between
+    neighbours in a row or between steps, and a normal distribution (KS test)."""
+    from scipy import stats
+
+    keys = np.random.default_rng(3).integers(0, 2**64, size=100, dtype=np.uint64)
+    rows = [_stream(keys, np.full(100, t), 10) for t in range(400)]
+    z = np.stack(rows)  # (T, K, m)
+    flat = z.ravel()
+    assert abs(flat.mean()) < 5 / np.sqrt(flat.size)
+    assert abs(flat.var() - 1.0) < 5 * np.sqrt(2 / flat.size)
+    bound = 5 / np.sqrt(flat.size / 10)
+    assert abs(np.corrcoef(z[..., 0].ravel(), z[..., 1].ravel())[0, 1]) < bound  # cos/sin pair
+    assert abs(np.corrcoef(z[..., 1].ravel(), z[..., 2].ravel())[0, 1]) < bound  # next pair
+    assert abs(np.corrcoef(z[:-1].ravel(), z[1:].ravel())[0, 1]) < 5 / np.sqrt(flat.size)
+    assert abs(np.corrcoef(z[:, :-1].ravel(), z[:, 1:].ravel())[0, 1]) < 5 / np.sqrt(flat.size)
+    assert stats.kstest(flat, "norm").pvalue > 1e-4
+    assert np.isfinite(flat).all()
+
+
+def test_stream_normals_are_a_function_of_key_and_step():
+    """The same (key, step) gives the same row in any batch and any order; another key or
+    step gives other numbers; an odd row length is the even one's prefix."""
+    keys, steps = [7, 2**63 + 5, 7], [3, 3, 4]
+    a = _stream(keys, steps, 5)
+    assert np.array_equal(a, _stream(keys[::-1], steps[::-1], 5)[::-1])
+    assert np.array_equal(a[1], _stream([keys[1]], [3], 5)[0])
+    assert not np.isin(a[0], a[1]).any() and not np.isin(a[0], a[2]).any()
+    assert np.array_equal(_stream([7], [3], 6)[0, :5], a[0])
+
+
+def test_stream_key_comes_from_the_copys_generator():
+    from formation_envs.seeding import stream_key
+
+    assert stream_key(np.random.default_rng(9)) == stream_key(np.random.default_rng(9))
+    assert stream_key(np.random.default_rng(9)) != stream_key(np.random.default_rng(10))
