@@ -606,13 +606,14 @@ class FormationVectorEnv(_BatchedTask, VectorEnv):
     def _step_next(self, force: Array) -> tuple[Array, Array, Array, Array, dict[str, Any]]:
         """``NEXT_STEP``: copies that ended last step are reset now, the others stepped.
 
-        All copies go through one engine step; a resetting copy gets zero force, its random
-        stream is restored before its reset (so its draws are a single env's), and the reset
-        overwrites whatever that step did to it.
+        All copies go through one engine step; a resetting copy gets zero force, and the reset
+        overwrites whatever that step did to it. A step draws nothing from the copies'
+        generators (the conditions' per-step normals are a function of each copy's stream key
+        and step, :func:`~formation_envs.seeding.stream_normals`), so the reset's draws are a
+        single env's.
         """
         pending = self._ended
         idx = np.flatnonzero(pending)
-        streams = [self.engine.rngs[c].bit_generator.state for c in idx.tolist()]
         if idx.size:
             force = force.copy()
             force[idx] = 0.0
@@ -620,8 +621,6 @@ class FormationVectorEnv(_BatchedTask, VectorEnv):
         rewards, terminated, truncated = res.rewards, res.terminated, res.truncated
         infos = self._masked(res.infos, None)
         if idx.size:
-            for c, state in zip(idx.tolist(), streams, strict=True):
-                self.engine.rngs[c].bit_generator.state = state
             self.engine.reset(indices=idx)
             rewards, terminated, truncated = rewards.copy(), terminated.copy(), truncated.copy()
             rewards[idx] = 0.0
