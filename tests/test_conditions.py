@@ -18,12 +18,13 @@ from formation_envs import displacement_v0, distance_v0, heterogeneous_v0
 from formation_envs.conditions import (
     BENCHMARK_CONDITIONS,
     CONDITION_TABLE,
+    FAILURE_WINDOW,
     UNSET,
     Conditions,
     Failure,
     resolve_conditions,
 )
-from formation_envs.config import DEFAULT_MAX_FORCE, make_config
+from formation_envs.config import DEFAULT_MAX_FORCE, make_config, sample_start
 from formation_envs.constraints import members as _members
 from formation_envs.engine import Engine
 from formation_envs.observation import ObservationBuilder
@@ -32,6 +33,7 @@ from formation_envs.perturbations import (
     ou_coefficients,
     saturate,
 )
+from formation_envs.seeding import copy_seed
 
 TASK_MODULES = {name: importlib.import_module(m) for name, m in formation_envs.TASK_MODULES.items()}
 #: Every condition option explicitly off (from the table; a zero wind is off too).
@@ -419,6 +421,65 @@ def test_batched_engine_copies_equal_single_envs_under_hard(rng):
             np.testing.assert_array_equal(batch.sim.q[c], s.sim.q[0])
             for key, val in rb.infos.items():
                 np.testing.assert_array_equal(val[c], rs.infos[key][0])
+
+
+def _reset_draws(cfg, rng):
+    """The documented reset draws of one copy after its start, on a fresh generator
+    (docs/conditions.md, "Seeding"): masses, friction, failure agent and time, and the stream
+    key only when gusts or noise are on. Returns the key (or None)."""
+    cond, n = cfg.conditions, cfg.n_agents
+    sample_start(cfg, rng)
+    if cond.mass_range is not None:
+        rng.uniform(*cond.mass_range, size=n)
+    if cond.friction_range is not None:
+        rng.uniform(*cond.friction_range, size=n)
+    if cond.fails:
+        rng.integers(n)
+        rng.uniform(*FAILURE_WINDOW)
+    if cond.gust_std > 0 or cond.noisy:
+        return rng.integers(0, 2**64, dtype=np.uint64)
+    return None
+
+
+@pytest.mark.parametrize("name", [n for n in BENCHMARK_CONDITIONS if n != "nominal"])
+def test_a_stream_key_is_drawn_only_when_gusts_or_noise_are_on(name):
+    """After a reset each copy's generator stands where the documented draws leave it: the
+    bundles without gusts or noise draw no key (their draws are those from before the
+    counter-based stream), and steps draw nothing from it."""
+    cfg = make_config("distance", conditions=name, max_steps=20)
+    eng = Engine(cfg, 2)
+    for c in range(2):
+        eng.seed(40 + c, c)
+    eng.reset()
+    for _ in range(5):
+        eng.step(np.zeros((2, cfg.n_agents, cfg.dim)))
+    for c in range(2):
+        ref = np.random.default_rng(40 + c)
+        key = _reset_draws(cfg, ref)
+        assert eng.rngs[c].bit_generator.state == ref.bit_generator.state
+        if key is not None:
+            assert eng.perturb._keys[c] == key
+
+
+def test_every_copy_and_every_episode_gets_its_own_stream_key(rng):
+    """Copies seeded alike but for the copy index, and successive episodes of one copy, get
+    distinct keys and so distinct noise; reseeding repeats the key."""
+    cfg = make_config("distance", conditions="hard", max_steps=20)
+    eng = Engine(cfg, 8)
+    for c in range(8):
+        eng.seed(copy_seed(5, c), c)
+    eng.reset()
+    first = eng.perturb._keys.copy()
+    noise = eng.perturb._noise.copy()
+    assert len(set(first.tolist())) == 8
+    assert len({row.tobytes() for row in noise}) == 8
+    eng.reset(indices=np.array([3]))  # a new episode of copy 3, no reseed: a new key
+    assert eng.perturb._keys[3] != first[3]
+    np.testing.assert_array_equal(np.delete(eng.perturb._keys, 3), np.delete(first, 3))
+    eng.seed(copy_seed(5, 3), 3)
+    eng.reset(indices=np.array([3]))
+    assert eng.perturb._keys[3] == first[3]
+    np.testing.assert_array_equal(eng.perturb._noise[3], noise[3])
 
 
 # ------------------------------------------------------------------------------ failure

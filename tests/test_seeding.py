@@ -174,3 +174,53 @@ def test_stream_key_comes_from_the_copys_generator():
 
     assert stream_key(np.random.default_rng(9)) == stream_key(np.random.default_rng(9))
     assert stream_key(np.random.default_rng(9)) != stream_key(np.random.default_rng(10))
+
+
+_M64 = (1 << 64) - 1
+
+
+def _splitmix64_reference(seed: int, count: int) -> list[int]:
+    """SplitMix64 in plain Python integers, as Vigna's splitmix64.c: state += γ, then the
+    finaliser of the state."""
+    out, state = [], seed
+    for _ in range(count):
+        state = (state + 0x9E3779B97F4A7C15) & _M64
+        z = state
+        z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & _M64
+        z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & _M64
+        out.append(z ^ (z >> 31))
+    return out
+
+
+def test_splitmix64_is_the_published_generator():
+    """The Python reference gives the published first outputs of seed 1234567 (Rosetta Code,
+    "Pseudo-random numbers/Splitmix64"), and the kernel's output n of a key is the reference's
+    output n of that seed, for keys across the 64-bit range."""
+    from formation_envs.seeding import _splitmix
+
+    published = [6457827717110365317, 3203168211198807973, 9817491932198370423,
+                 4593380528125082431, 16408922859458223821]  # fmt: skip
+    assert _splitmix64_reference(1234567, 5) == published
+    for key in (0, 1234567, 2**63 + 11, _M64):
+        want = _splitmix64_reference(key, 40)
+        got = [int(_splitmix(np.uint64(key), np.uint64(n))) for n in range(40)]
+        assert got == want
+
+
+def test_stream_normals_are_box_muller_of_the_splitmix64_outputs():
+    """Row (key, t) of m normals: pair p uses outputs 2P·t + 2p and 2P·t + 2p + 1 of the
+    key's SplitMix64 (P = ⌈m/2⌉), mapped to u = (⌊x / 2¹¹⌋ + ½)·2⁻⁵³ and through Box–Muller;
+    recomputed here in plain Python floats (math)."""
+    import math
+
+    key, m = 2**61 + 12345, 7
+    pairs = (m + 1) // 2
+    for t in (0, 1, 5, 1000):
+        x = _splitmix64_reference(key, 2 * pairs * (t + 1))[2 * pairs * t :]
+        u = [((v >> 11) + 0.5) / 2.0**53 for v in x]
+        want = []
+        for p in range(pairs):
+            r = math.sqrt(-2.0 * math.log(u[2 * p]))
+            want += [r * math.cos(2.0 * math.pi * u[2 * p + 1]),
+                     r * math.sin(2.0 * math.pi * u[2 * p + 1])]  # fmt: skip
+        np.testing.assert_allclose(_stream([key], [t], m)[0], want[:m], rtol=1e-13, atol=1e-15)
