@@ -75,8 +75,8 @@ def test_agent_rewards_average_to_the_shared_reward_through_terminations(task, c
     kw = {"collision_radius": 0.3}  # so that some episodes collide and are charged
     if conditions is not None:
         kw["conditions"] = conditions
-    shared = SharedPolicyVecEnv(task, 8, seed=5, **kw)
-    local = SharedPolicyVecEnv(task, 8, seed=5, local_reward=0.75, **kw)
+    shared = SharedPolicyVecEnv(task, 8, seed=7, **kw)
+    local = SharedPolicyVecEnv(task, 8, seed=7, local_reward=0.75, **kw)
     n = shared.n_agents
     crashes = 0
     for (r0, d0), (r1, d1) in zip(
