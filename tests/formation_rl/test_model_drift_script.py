@@ -8,7 +8,8 @@ import pytest
 from rl_helpers import load_script
 
 ROOT = Path(__file__).resolve().parents[2]
-MODEL = ROOT / "models" / "distance-hard-residual-seed0"
+#: a nominal model: the hard rows predate the current noise stream (test_shipped_models.py)
+MODEL = ROOT / "models" / "distance-nominal-residual-seed0"
 
 
 @pytest.mark.skipif(not MODEL.is_dir(), reason=f"{MODEL.name} is not shipped")
@@ -17,7 +18,7 @@ def test_a_shipped_model_matches_its_row_and_another_seeds_row_does_not(tmp_path
     d = script.drift(MODEL)
     assert d["terminated"] and d["success"] and d["max"] < 1e-6
     # the same model posing as seed 1: its costs are compared with seed 1's row and differ
-    fake = tmp_path / "distance-hard-residual-seed1"
+    fake = tmp_path / "distance-nominal-residual-seed1"
     fake.mkdir()
     for f in MODEL.iterdir():
         text = f.read_bytes()
@@ -48,7 +49,7 @@ def test_episode_seeds_that_are_not_consecutive_are_an_error(tmp_path, monkeypat
     script = load_script("model_drift")
     data = tmp_path / "data"
     data.mkdir()
-    src = script.DATA / "distance-hard.csv"
+    src = script.DATA / "distance-nominal.csv"
     lines = src.read_text().splitlines(keepends=True)
     col = lines[0].split(",").index("episode_seed")
     # shift the last episode's seed by 100 in every row
@@ -59,7 +60,7 @@ def test_episode_seeds_that_are_not_consecutive_are_an_error(tmp_path, monkeypat
         if int(cells[col]) == last:
             cells[col] = str(last + 100)
         out.append(",".join(cells))
-    (data / "distance-hard.csv").write_text("".join(out))
+    (data / "distance-nominal.csv").write_text("".join(out))
     monkeypatch.setattr(script, "DATA", data)
     with pytest.raises(ValueError, match="not consecutive"):
         script.drift(MODEL)

@@ -13,16 +13,18 @@ import pytest
 from rl_helpers import load_script
 
 ROOT = Path(__file__).resolve().parents[2]
-MODEL = ROOT / "models" / "bearing-hard-residual-seed0"  # one collision on the page's episodes
+#: One collision on the page's episodes; nominal: the hard rows of the page's data predate the
+#: current noise stream (tests/formation_rl/test_shipped_models.py)
+MODEL = ROOT / "models" / "bearing-nominal-residual-seed1"
 
 
 @pytest.mark.skipif(not MODEL.is_dir(), reason=f"{MODEL.name} is not shipped")
 def test_terminations_match_the_page_and_the_clip_bounds_what_is_kept():
     script = load_script("termination_scale")
     row = script.scale_row(MODEL, script.EPISODES)
-    data = ROOT / "docs" / "data" / "rl_benchmark" / "bearing-hard.csv"
+    data = ROOT / "docs" / "data" / "rl_benchmark" / "bearing-nominal.csv"
     rows = [
-        r for r in csv.DictReader(data.open()) if r["policy"] == "residual" and r["run_seed"] == "0"
+        r for r in csv.DictReader(data.open()) if r["policy"] == "residual" and r["run_seed"] == "1"
     ]
     assert len(rows) == script.EPISODES
     assert row is not None and row["terminated"] == sum(r["terminated"] == "1" for r in rows)
