@@ -56,7 +56,10 @@ COMMON_DOC = """
     **Observation space.** ``Box(−inf, inf, (layout.size,), float32)``, local to the agent:
     its velocity error ξ_i = q̇_i − v* and one slot per constraint it belongs to (relative
     positions/velocities of the other members, target, error), padded to the largest degree with
-    a mask. Named slices: ``env.unwrapped.layout`` (:class:`~formation_envs.observation.
+    a mask; with ``neighbours=k``, k more slots [mask, r, w] for the k nearest agents within
+    ``sensing_radius`` (1 m by default), nearest first, constrained or not (exact and undelayed;
+    what ``PassivityController(env, barrier=True)`` senses, docs/theory.md §11).
+    Named slices: ``env.unwrapped.layout`` (:class:`~formation_envs.observation.
     ObservationLayout`). ``state()`` is the global state [q − centroid, q̇ − v*].
     Ground truth (not what agents observe): ``env.unwrapped.positions`` and
     ``env.unwrapped.velocities``, ``(N, d)`` arrays.
@@ -81,7 +84,8 @@ COMMON_DOC = """
 
     **Episode end.** Agents are points: they may pass through each other. Terminated when two
     agents that share a constraint come closer than ``collision_radius`` (0.05 m by default;
-    their bearing or angle becomes undefined) or the state stops being finite (the last
+    their bearing or angle becomes undefined), or with ``collisions="any"`` any two agents,
+    or the state stops being finite (the last
     finite observation is returned). Truncated after ``max_steps`` steps. After the end
     ``env.agents`` is empty; ``step({})`` then returns empty dicts (as PettingZoo's own envs, which
     SuperSuit's ``black_death_v3`` relies on), any other action raises until ``reset()``.
@@ -89,7 +93,9 @@ COMMON_DOC = """
     **Info.** ``infos[agent]``: ``hamiltonian`` (H^cl), ``formation_error`` (max |e| over all
     constraints), ``velocity_error`` (max_i |q̇_i − v*|), ``min_distance`` (any two agents),
     ``min_constraint_distance`` (agents sharing a constraint; both +inf when no such pair is
-    left after a failure), ``control_effort`` (Σ_i |u_i|² of the step).
+    left after a failure), ``control_effort`` (Σ_i |u_i|² of the step), ``closest_i`` and
+    ``closest_j`` (the indices i < j of the closest two agents, as numbers; −1 when fewer than
+    two are left).
 
     **Arguments.** ``preset``, ``formation`` (a custom :class:`~formation_envs.Formation` of the
     task's constraint types; it must be infinitesimally rigid unless ``allow_flexible=True``),
@@ -100,7 +106,9 @@ COMMON_DOC = """
     (default: the paper example's horizon / dt; ``max_cycles`` is PettingZoo's name for it),
     ``render_mode`` (``"human"``, ``"rgb_array"``; ``metadata["render_fps"]`` = round(1/dt), real
     time), ``collision_radius``, ``max_force`` (default 10 N), ``normalize_actions`` (default
-    False), ``start_noise`` (default 0.3), ``effort_weight`` (default 0.01). ``reset(options=)``
+    False), ``start_noise`` (default 0.3), ``effort_weight`` (default 0.01), ``collisions``
+    (``"constrained"``, the default, or ``"any"``), ``neighbours`` (k, default 0; ``"all"``:
+    N − 1) and ``sensing_radius``. ``reset(options=)``
     reads ``initial_positions`` (N, d); an unknown option is ignored with a ``UserWarning``
     naming it (PettingZoo's API test passes one). A bad or unknown argument raises a
     ``formation_envs.errors.FormationError`` (a ``ValueError``) naming it, at construction.
@@ -129,7 +137,10 @@ CONDITION_OPTIONS
     horizon at its worst per-step cost (Rewards, docs/theory.md §9); episodes that reach the horizon
     have the same rewards as before. Also within v0 (formation_envs 0.1.x): the default
     ``max_force`` went from 100 N to 10 N (the tasks' force scale, see Action Space),
-    ``normalize_actions``, ``max_cycles``, ``n_agents`` and ``dim`` were added. Dynamics, rewards
+    ``normalize_actions``, ``max_cycles``, ``n_agents``, ``dim``, ``collisions``, ``neighbours``
+    and ``sensing_radius`` were added, and the ``closest_i``/``closest_j`` infos; the defaults
+    keep v0's episodes (``collisions="any"`` is an option rather than a v1, so every published
+    table stays comparable). Dynamics, rewards
     and observations are unchanged, every action inside ±10 N acts exactly as before, and
     ``max_force=100`` restores the old space and every old number. Kept as v0 rather than v1 because
     the old default was unusable for learning (random exploration, RLlib's action normalisation,

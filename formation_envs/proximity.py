@@ -12,36 +12,45 @@ concern every pair. Batched over copies: positions ``q`` and velocities ``q̇`` 
 
 from __future__ import annotations
 
-from functools import lru_cache
-
 import numpy as np
+
+from formation_envs.jit import njit
 
 Array = np.ndarray
 
 
-@lru_cache(maxsize=64)
-def _pairs(n: int) -> tuple[Array, Array]:
-    """The unordered pairs (i < j) of n agents, row-major."""
-    i, j = np.triu_indices(n, k=1)
-    return i, j
-
-
 def closest_pairs(q: Array, present: Array | None = None) -> tuple[Array, Array, Array]:
     """``(distance (B,), i (B,), j (B,))``: the closest two agents of each copy among the
-    ``present`` ones (``(B, N)`` bool, default all); +inf and (−1, −1) where fewer than two are."""
-    q = np.asarray(q, dtype=float)
-    b, n = q.shape[:2]
-    i, j = _pairs(n)
-    if not i.size:
-        return np.full(b, np.inf), np.full(b, -1), np.full(b, -1)
-    diff = q[:, j] - q[:, i]
-    dist2 = np.einsum("bpi,bpi->bp", diff, diff)
-    if present is not None:
-        dist2 = np.where(present[:, i] & present[:, j], dist2, np.inf)
-    best = np.argmin(dist2, axis=1)
-    d2 = np.take_along_axis(dist2, best[:, None], axis=1)[:, 0]
-    found = np.isfinite(d2)
-    return np.sqrt(d2), np.where(found, i[best], -1), np.where(found, j[best], -1)
+    ``present`` ones (``(B, N)`` bool, default all); +inf and (−1, −1) where fewer than two are.
+    Ties go to the first pair in row-major order; a NaN distance never counts."""
+    q = np.ascontiguousarray(q, dtype=float)
+    b = q.shape[0]
+    dist, pair = np.empty(b), np.empty((b, 2), dtype=np.int64)
+    mask = np.ones((1, 1), dtype=np.bool_) if present is None else np.asarray(present, bool)
+    _closest(q, mask, present is not None, dist, pair)
+    return dist, pair[:, 0], pair[:, 1]
+
+
+@njit
+def _closest(q, present, use_present, dist, pair):
+    """The all-pairs scan of :func:`closest_pairs`, one copy at a time."""
+    nb, n, d = q.shape
+    for b in range(nb):
+        best, bi, bj = np.inf, -1, -1
+        for i in range(n):
+            if use_present and not present[b, i]:
+                continue
+            for j in range(i + 1, n):
+                if use_present and not present[b, j]:
+                    continue
+                s = 0.0
+                for c in range(d):
+                    x = q[b, j, c] - q[b, i, c]
+                    s += x * x
+                if s < best:
+                    best, bi, bj = s, i, j
+        dist[b] = np.sqrt(best)
+        pair[b, 0], pair[b, 1] = bi, bj
 
 
 def neighbour_block(

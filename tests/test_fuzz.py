@@ -141,16 +141,19 @@ def step(form: str, env, action):
         if isinstance(action, np.ndarray) and action.shape[:1] == (len(env.possible_agents),):
             action = {a: action[env.agent_index[a]] for a in env.agents}
         obs, rewards, terms, truncs, infos = env.step(action)
-        return obs, rewards, infos
+        return obs, rewards, infos, not env.agents
     if form == "sb3":
-        obs, rewards, _, infos = env.step(action)
-        return obs, rewards, infos
-    obs, rewards, _, _, infos = env.step(action)
-    return obs, rewards, infos
+        obs, rewards, _, infos = env.step(action)  # resets itself
+        return obs, rewards, infos, False
+    obs, rewards, term, trunc, infos = env.step(action)
+    return obs, rewards, infos, form == "gym" and bool(term or trunc)  # vector: autoreset
+
+
+_ENDED: set[int] = set()  # ids of reused gym envs whose episode has ended
 
 
 def done(form: str, env) -> bool:
-    return form == "parallel" and not env.agents
+    return (form == "parallel" and not env.agents) or id(env) in _ENDED
 
 
 def exercise(form: str, env, seed: int, steps: int = 3) -> None:
@@ -168,14 +171,14 @@ def exercise(form: str, env, seed: int, steps: int = 3) -> None:
     rng = np.random.default_rng(seed)
     bound = float(env.config.max_force)
     for _ in range(steps):
-        if done(form, env):
-            break
         action = rng.uniform(-bound, bound, action_shape(form, env)).astype(np.float32)
         action = np.clip(action, -bound, bound)  # float32 rounding must not leave the box
-        obs, rewards, infos = step(form, env, action)
+        obs, rewards, infos, ended = step(form, env, action)
         assert_finite(obs, "observation")
         assert_finite(rewards, "reward")
         assert_finite(infos, "info")
+        if ended:
+            break
 
 
 # ============================================================================================
@@ -527,7 +530,9 @@ def test_actions_work_or_raise_a_named_error(data, form, conditions):
     action = data.draw(actions(action_shape(form, env), float(env.config.max_force)))
     q_before = env.unwrapped.positions if form == "parallel" else env.positions
     try:
-        obs, rewards, infos = step(form, env, action)
+        obs, rewards, infos, ended = step(form, env, action)
+        if ended and form == "gym":
+            _ENDED.add(id(env))
     except Exception as exc:  # noqa: BLE001
         check_error(exc, ("action", "agent_"))
         assert isinstance(exc, ActionError)

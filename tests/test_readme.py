@@ -49,3 +49,14 @@ def test_extras_take_a_torch_range_and_the_commands_pin_the_cpu_build():
     assert pins == ["torch==2.13.0"]
     for command in _readme_commands():
         assert "pip install -c constraints/cpu.txt -e" in command, command
+
+
+def test_the_readme_barrier_example_runs_and_keeps_agents_apart():
+    text = (ROOT / "README.md").read_text()
+    section = text.split("## Collision-free by construction", 1)[1]
+    code = section.split("```python", 1)[1].split("```", 1)[0]
+    scope: dict = {}
+    exec(compile(code.replace("print(", "_ = ("), "README", "exec"), scope)  # noqa: S102
+    info = scope["infos"]["agent_0"]
+    assert not any(scope["terminations"].values())
+    assert info["min_distance"] > 0.3 and info["formation_error"] > 0.1  # apart, distorted
