@@ -138,7 +138,14 @@ def config_kwargs(config: EnvConfig) -> dict[str, Any]:
         "effort_weight": config.effort_weight,
         "conditions": config.conditions,
         "normalize_actions": config.normalize_actions,
+        "collisions": config.collisions,
+        "neighbours": config.neighbours,
+        "sensing_radius": config.sensing_radius,
     }
+    if config.reward != "cost":
+        kw["reward"] = config.reward
+        kw["reward_scale"] = config.reward_scale
+        kw["divergence_cost"] = config.divergence_cost
     if config.preset is not None:
         kw["preset"] = config.preset
     else:
@@ -392,8 +399,10 @@ def _moved(start: Array, k: int, config: EnvConfig) -> Array:
 
 def check_observation_locality(s: _Subject) -> None:
     """Moving an agent that shares no constraint with agent i leaves i's observation unchanged
-    (at reset and over a few steps with the same forces); the moved agent's own changes."""
+    (at reset and over a few steps with the same forces); the moved agent's own changes. With
+    neighbour slots only the constraint part is compared: those slots sense whoever is near."""
     partners = _partners(s.config)
+    local = slice(0, s.config.layout.slots.stop)
     n = s.config.n_agents
     pairs = [(i, k) for i in range(n) for k in range(n) if k != i and k not in partners[i]]
     if not pairs:
@@ -410,12 +419,12 @@ def check_observation_locality(s: _Subject) -> None:
         rng = np.random.default_rng(seed)
         for t in range(min(s.steps, 3) + 1):
             ai, ak = agents[i], agents[k]
-            if ai in obs_a and not np.array_equal(obs_a[ai], obs_b[ai]):
+            if ai in obs_a and not np.array_equal(obs_a[ai][local], obs_b[ai][local]):
                 raise AssertionError(
                     f"{ai}'s observation changed at step {t} when {ak}, which shares no "
                     f"constraint with it, was moved: observations are not local"
                 )
-            if t == 0 and ak in obs_a and np.array_equal(obs_a[ak], obs_b[ak]):
+            if t == 0 and ak in obs_a and np.array_equal(obs_a[ak][local], obs_b[ak][local]):
                 raise AssertionError(f"moving {ak} did not change its own observation")
             if t == min(s.steps, 3) or not env_a.agents or not env_b.agents:
                 break

@@ -64,6 +64,20 @@ def test_every_benchmark_condition_passes(conditions):
     assert report.ok
 
 
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"neighbours": "all", "collisions": "any"},
+        {"neighbours": 2, "sensing_radius": 0.8, "reward": "log"},
+    ],
+)
+def test_proximity_and_reward_options_pass(kwargs):
+    """Every option survives the checker's rebuilds (vector env, seeds) and its locality test
+    (neighbour slots sense whoever is near; the constraint part stays local)."""
+    report = check_formation_env(lambda: distance_v0.parallel_env(max_steps=SHORT, **kwargs))
+    assert report.ok, report
+
+
 def test_readme_custom_formation_passes_in_one_call():
     report = check_formation_env(lambda: distance_v0.parallel_env(formation=readme_formation()))
     assert report.ok and not report.skipped  # agents 0 and 3 share no constraint: locality runs
