@@ -87,9 +87,9 @@ def section(progress: bool = True) -> str:
     nominal = [s for (t, c, n), s in stats.items() if c == "nominal"]
     hard = [s for (t, c, n), s in stats.items() if c == "hard"]
     over = [
-        f"{t} ({s['change']:+.1%})"
+        f"{t}/{c} ({s['change']:+.1%})"
         for (t, c, n), s in stats.items()
-        if c == "nominal" and n == EPISODES and s["change"] > GOAL_COST
+        if c in ("nominal", "hard") and n == EPISODES and s["change"] > GOAL_COST
     ]
     lines = [
         f'- 0 collisions under "nominal" on every task, on the {EPISODES} benchmark starts and '
@@ -101,8 +101,8 @@ def section(progress: bool = True) -> str:
             if all(s["collisions"] <= GOAL_HARD_COLLISIONS for s in hard)
             else "**not met**."
         ),
-        f"- at most {GOAL_COST:.0%} dearer, in total over the nominal benchmark episodes where the "
-        "baseline does not collide: "
+        f"- at most {GOAL_COST:.0%} dearer, in total over the benchmark episodes where the "
+        'baseline does not collide, under "nominal" and "hard": '
         + ("**met** on every task." if not over else f"**not met** on {', '.join(over)}."),
     ]
     return "\n".join(
