@@ -55,8 +55,10 @@ ROOT = Path(__file__).resolve().parents[1]
 LEARNERS = ("sb3-ppo", "mappo")
 DEFAULT_CONDITIONS = ("nominal", "hard")
 DEFAULT_SEEDS = (0, 1, 2)
-#: Agent-steps per run (the residual learning curves flatten after 2–3M).
-DEFAULT_TIMESTEPS = 3_000_000
+#: Agent-steps per run: the calibration trial's budget (pure PPO on displacement/nominal had
+#: reached 0.67–0.75 × the baseline by then), within the 2–3M at which the residual learning
+#: curves flatten.
+DEFAULT_TIMESTEPS = 2_500_000
 #: The benchmark's evaluation episodes (seeds EVAL_SEED …), as in docs/rl_benchmark.md.
 EPISODES = 32
 #: The goal: mean cost ≤ GOAL_NOMINAL × the baseline's under "nominal" on every task, and
@@ -241,14 +243,15 @@ def command(args) -> tuple[str, bool]:
     """The command that regenerates the page, and whether it is the full table."""
     parts = ["python scripts/learnability.py"]
     full = (
-        tuple(args.learners) == LEARNERS
-        and tuple(args.tasks) == tuple(TASKS)
+        tuple(args.tasks) == tuple(TASKS)
         and tuple(args.conditions) == DEFAULT_CONDITIONS
         and tuple(args.seeds) == DEFAULT_SEEDS
         and args.timesteps == DEFAULT_TIMESTEPS
     )
+    if tuple(args.learners) != LEARNERS:
+        parts += ["--learners", *args.learners]
     if not full:
-        parts += ["--learners", *args.learners, "--tasks", *args.tasks]
+        parts += ["--tasks", *args.tasks]
         parts += ["--conditions", *args.conditions, "--seeds", *map(str, args.seeds)]
         parts += ["--timesteps", str(args.timesteps)]
     return " ".join(parts), full
@@ -320,7 +323,7 @@ def page(args, groups: dict[tuple[str, str], list[dict[str, str]]]) -> str:
             met = len(nominal) == len(TASKS) and len(hard) >= GOAL_HARD_TASKS
             head = "goal met" if met else "goal not met"
         else:
-            head = "no verdict (the sweep is incomplete or a pilot)"
+            head = "no verdict (its runs are missing)" if full else "no verdict (a pilot)"
         lines.append(
             f"- **{learner}**: {head}. Within {GOAL_NOMINAL}× under nominal: "
             f"{len(nominal)} of {len(args.tasks)} tasks; cheaper under hard: {len(hard)}. "

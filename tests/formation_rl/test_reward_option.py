@@ -112,3 +112,21 @@ def test_learnability_rejects_bad_arguments(tmp_path, capsys):
     argv = ["--learners", "mappo", "--benchmarl-python", str(tmp_path / "nothing")]
     assert learn.main([*argv, "--doc", str(tmp_path / "x.md")]) == 2
     assert "cannot import benchmarl" in capsys.readouterr().err
+
+
+def test_learnability_gives_each_complete_learner_its_verdict(tmp_path):
+    """A learner whose whole sweep is there is judged although another learner's is missing."""
+    learn = load_script("learnability")
+    doc = tmp_path / "learnability.md"
+    budget = learn.DEFAULT_TIMESTEPS
+    for task in learn.TASKS:
+        for cond in learn.DEFAULT_CONDITIONS:
+            rows = learn.metric_rows(learn.BASELINE, "", "", [_M(1.0)] * 2)
+            for seed in learn.DEFAULT_SEEDS:
+                rows += learn.metric_rows("sb3-ppo", seed, budget, [_M(0.9)] * 2)
+            learn.write_rows(learn.data_file(doc, task, cond), rows)
+    assert learn.main(["--report-only", "--doc", str(doc)]) == 0
+    text = doc.read_text()
+    assert "Pilot" not in text
+    assert "- **sb3-ppo**: goal met." in text
+    assert "- **mappo**: no verdict (its runs are missing)." in text
