@@ -102,3 +102,41 @@ def test_train_config_with_the_barrier():
         TrainConfig(task="distance", mode="pure", barrier=True)
     with pytest.raises(ValueError, match="--barrier must be true or false"):
         TrainConfig(task="distance", mode="passive", barrier="yes")
+
+
+def test_every_wrapper_form_rests_on_the_barrier_law():
+    """A zero residual applies exactly the barrier baseline, in the PettingZoo and gymnasium
+    wrappers as in the vector one; without ``barrier=True`` it applies the plain law."""
+    import gymnasium as gym
+
+    from baselines.passivity import PassivityController
+    from formation_envs import distance_v0
+    from formation_rl.wrappers import ResidualGymWrapper, ResidualParallelEnv
+
+    kw = {"collisions": "any", "neighbours": "all", "start_noise": 0.8}
+    close = None
+    for seed in range(50):  # a start with a pair inside the barrier's range
+        probe = distance_v0.parallel_env(**kw)
+        probe.reset(seed=seed)
+        q = probe.unwrapped.positions
+        gaps = np.linalg.norm(q[:, None] - q[None], axis=-1) + np.eye(len(q)) * 9
+        if gaps.min() < 0.4:
+            close = seed
+            break
+    assert close is not None
+    for barrier in (True, False):
+        inner = distance_v0.parallel_env(**kw)
+        env = ResidualParallelEnv(inner, barrier=barrier)
+        obs, _ = env.reset(seed=close)
+        raw = inner.unwrapped.engine.last_obs.astype(float)
+        want = PassivityController(inner, barrier=barrier).batch(raw)[0]
+        env.step({a: np.zeros(2, np.float32) for a in env.agents})
+        np.testing.assert_allclose(inner.unwrapped.engine.applied_force[0], want, atol=1e-6)
+        genv = ResidualGymWrapper(gym.make("formation_envs/Distance-v0", **kw), barrier=barrier)
+        genv.reset(seed=close)
+        base = genv.unwrapped.engine
+        want = PassivityController.from_config(base.config, barrier=barrier).batch(
+            base.last_obs.astype(float)
+        )[0]
+        genv.step(np.zeros(genv.action_space.shape, np.float32))
+        np.testing.assert_allclose(base.applied_force[0], want, atol=1e-6)
