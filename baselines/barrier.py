@@ -192,7 +192,13 @@ def serve_first(
     c ∈ [0, 1] that fits the budget, then the rest x by the largest s ∈ [0, 1] that keeps the sum
     in it. The budget is the box |u_c| ≤ ``bound`` and, when ``limit`` is given, the actuator's
     |u| ≤ L (``kind="norm"``) or |u_c| ≤ L (``"box"``)."""
-    p, x = np.asarray(priority, dtype=float), np.asarray(rest, dtype=float)
+    with np.errstate(over="ignore"):  # a ratio to a tiny force is +inf: no limit, as meant
+        return _serve_first(
+            np.asarray(priority, float), np.asarray(rest, float), bound, limit, kind
+        )
+
+
+def _serve_first(p: Array, x: Array, bound: float, limit: float | None, kind: str) -> Array:
     box = bound if limit is None or kind != "box" else min(bound, limit)
     big = np.max(np.abs(p), axis=-1, keepdims=True)
     c = np.minimum(1.0, np.divide(box, big, out=np.ones_like(big), where=big > 0))

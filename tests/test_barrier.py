@@ -184,7 +184,12 @@ from baselines.rollout import rollout  # noqa: E402
 from formation_envs.config import make_config  # noqa: E402
 from formation_envs.tasks import TASKS  # noqa: E402
 
-forces = arrays(float, (6, 2), elements=st.floats(-50, 50))
+#: components 0 or of magnitude 1e-6 … 50 N (the test recovers s from the sum, which round-off
+#: at subnormal magnitudes would swamp)
+forces = arrays(
+    float, (6, 2),
+    elements=st.one_of(st.just(0.0), st.floats(1e-6, 50), st.floats(-50, -1e-6)),
+)  # fmt: skip
 
 
 @settings(max_examples=300, deadline=None)
@@ -213,7 +218,9 @@ def test_serve_first_keeps_the_budget_and_serves_the_priority_first(p, x, limit,
     xs = x[fits]
     s = np.einsum("ki,ki->k", rest, xs) / np.maximum(np.einsum("ki,ki->k", xs, xs), 1e-300)
     np.testing.assert_allclose(rest, s[:, None] * xs, atol=1e-9)
-    assert np.all((s >= -1e-12) & (s <= 1 + 1e-12))
+    # s is recovered from (p + s x) − p: its round-off grows as |p| / |x|
+    tol = 1e-12 * (1 + np.abs(p[fits]).max(-1) / np.maximum(np.abs(xs).max(-1), 1e-300))
+    assert np.all((s >= -tol) & (s <= 1 + tol))
 
 
 def test_the_barrier_needs_neighbour_slots_and_enough_sensing_range():
