@@ -66,7 +66,8 @@ def row(task: str, conditions: str, res: dict, n: int) -> tuple[str, dict]:
         f"| {task} | {conditions} | {n} | {t0.sum()} | **{t1.sum()}** | {c0.mean():.4g} | "
         f"{c1.mean():.4g} | {change:+.1%} | {worst:+.1%} |"
     )
-    return cells, {"collisions": int(t1.sum()), "change": change, "worst": worst}
+    stats = {"collisions": int(t1.sum()), "change": change, "worst": worst}
+    return cells, {**stats, "with": float(c1[safe].sum()), "without": float(c0[safe].sum())}
 
 
 def section(progress: bool = True) -> str:
@@ -91,6 +92,12 @@ def section(progress: bool = True) -> str:
         for (t, c, n), s in stats.items()
         if c in ("nominal", "hard") and n == EPISODES and s["change"] > GOAL_COST
     ]
+    pooled = {
+        c: sum(s["with"] for (t, cc, n), s in stats.items() if cc == c and n == EPISODES)
+        / sum(s["without"] for (t, cc, n), s in stats.items() if cc == c and n == EPISODES)
+        - 1
+        for c in ("nominal", "hard")
+    }
     lines = [
         f'- 0 collisions under "nominal" on every task, on the {EPISODES} benchmark starts and '
         f"{RANDOM_STARTS} random starts each: "
@@ -104,6 +111,9 @@ def section(progress: bool = True) -> str:
         f"- at most {GOAL_COST:.0%} dearer, in total over the benchmark episodes where the "
         'baseline does not collide, under "nominal" and "hard": '
         + ("**met** on every task." if not over else f"**not met** on {', '.join(over)}."),
+        "- the same pooled over the five tasks' episodes: "
+        + ", ".join(f"{c} {v:+.1%}" for c, v in pooled.items())
+        + (" (**met**)." if max(pooled.values()) <= GOAL_COST else " (**not met**)."),
     ]
     return "\n".join(
         [

@@ -33,7 +33,7 @@ def test_reduced_table_and_splice(tmp_path, monkeypatch):
     rows = [line for line in text.splitlines() if line.startswith("| distance") or
             line.startswith("| angle")]  # fmt: skip
     assert len(rows) == 2 * 2 + 2  # task × bundle, plus the random starts per task
-    assert text.count("**met**") + text.count("**not met**") == 3
+    assert text.count("**met**") + text.count("**not met**") == 4
 
 
 def test_a_doc_without_markers_is_an_error(tmp_path, monkeypatch, capsys):
