@@ -303,3 +303,25 @@ def test_parametrize_envs_builds_one_case_per_factory():
         parametrize_envs({})
     with pytest.raises(ValueError, match="factories"):
         parametrize_envs({"a": 3})
+
+
+def test_config_kwargs_rebuild_every_option():
+    """The checker's rebuild keeps every field of the config, options added later included."""
+    import dataclasses
+
+    from formation_envs.config import EnvConfig, make_config
+    from formation_envs.testing import config_kwargs
+
+    cfg = make_config(
+        "distance", dt=0.04, max_steps=77, collision_radius=0.03, max_force=8.0, start_noise=0.2,
+        effort_weight=0.02, conditions="noisy", normalize_actions=True, reward="log",
+        reward_scale=2.0, divergence_cost=500.0, collisions="any", neighbours=2,
+        sensing_radius=0.7, masses=2.0, friction=0.1, target_velocity=[0.5, -0.5],
+    )  # fmt: skip
+    again = make_config("distance", **config_kwargs(cfg))
+    for f in dataclasses.fields(EnvConfig):
+        a, b = getattr(cfg, f.name), getattr(again, f.name)
+        if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+            np.testing.assert_array_equal(a, b, err_msg=f.name)
+        elif f.name != "formation":
+            assert a == b, f.name
