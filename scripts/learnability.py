@@ -161,8 +161,12 @@ def mappo_run(args, task: str, cond: str, seed: int) -> list[dict[str, Any]] | N
         ]  # fmt: skip
         done = subprocess.run(cmd, cwd=ROOT, env=_repo_env(), check=False)
         if done.returncode != 0 or not result.is_file():
-            raise RuntimeError(f"MAPPO run {out} failed (exit {done.returncode}): {' '.join(cmd)}")
+            raise RunFailed(f"MAPPO run {out} failed (exit {done.returncode}): {' '.join(cmd)}")
     return json.loads(result.read_text())["episodes"]
+
+
+class RunFailed(RuntimeError):
+    """A training run that ended without a result (the sweep goes on without it)."""
 
 
 def _repo_env() -> dict[str, str]:
@@ -177,8 +181,9 @@ class _Row:
         self.cost, self.terminated, self.success = d["cost"], d["terminated"], d["success"]
 
 
-def update_group(args, task: str, cond: str) -> list[dict[str, str]]:
-    """The group's rows: the saved ones, plus every planned run not in them yet."""
+def update_group(args, task: str, cond: str, failed: list[str]) -> list[dict[str, str]]:
+    """The group's rows: the saved ones, plus every planned run not in them yet (a run that
+    fails is reported in ``failed`` and left out: the next call tries it again)."""
     path = data_file(args.doc, task, cond)
     rows = read_rows(path)
     if not any(r["learner"] == BASELINE for r in rows):
@@ -192,7 +197,12 @@ def update_group(args, task: str, cond: str) -> list[dict[str, str]]:
         if learner == "sb3-ppo":
             metrics = sb3_run(args, task, cond, seed)
         else:
-            found = mappo_run(args, task, cond, seed)
+            try:
+                found = mappo_run(args, task, cond, seed)
+            except RunFailed as exc:
+                failed.append(str(exc))
+                print(f"error: {exc}", file=sys.stderr, flush=True)
+                continue
             metrics = None if found is None else [_Row(d) for d in found]
         if metrics is None:
             continue
@@ -384,10 +394,11 @@ def check_args(args: argparse.Namespace) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
+    failed: list[str] = []
     try:
         check_args(args)
         groups = {
-            (t, c): update_group(args, t, c)
+            (t, c): update_group(args, t, c, failed)
             for t, c in itertools.product(args.tasks, args.conditions)
         }
     except ValueError as exc:
@@ -395,6 +406,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     args.doc.write_text(page(args, groups))
     print(f"wrote {args.doc}")
+    if failed:
+        print(f"error: {len(failed)} run(s) failed and are missing from the page", file=sys.stderr)
+        return 1
     return 0
 
 

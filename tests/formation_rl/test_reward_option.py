@@ -130,3 +130,22 @@ def test_learnability_gives_each_complete_learner_its_verdict(tmp_path):
     assert "Pilot" not in text
     assert "- **sb3-ppo**: goal met." in text
     assert "- **mappo**: no verdict (its runs are missing)." in text
+
+
+def test_learnability_goes_on_past_a_failed_run(tmp_path, capsys):
+    """A MAPPO run that dies (e.g. NaN actions) is reported, left out of the page and tried
+    again next time; the sweep's exit status says so."""
+    learn = load_script("learnability")
+    fake = tmp_path / "python"  # imports benchmarl (the probe), fails every training run
+    fake.write_text("#!/bin/sh\n[ \"$1\" = -c ] && exit 0\nexit 3\n")
+    fake.chmod(0o755)
+    doc = tmp_path / "learnability.md"
+    data = learn.data_file(doc, "bearing", "nominal")
+    learn.write_rows(data, learn.metric_rows(learn.BASELINE, "", "", [_M(1.0)]))
+    argv = ["--learners", "mappo", "--tasks", "bearing", "--conditions", "nominal", "--seeds",
+            "0", "1", "--benchmarl-python", str(fake), "--runs", str(tmp_path / "runs"),
+            "--doc", str(doc)]  # fmt: skip
+    assert learn.main(argv) == 1
+    err = capsys.readouterr().err
+    assert err.count("error: MAPPO run") == 2 and "2 run(s) failed" in err
+    assert "| bearing | nominal | mappo | missing |" in doc.read_text()
