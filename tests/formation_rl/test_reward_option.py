@@ -137,7 +137,7 @@ def test_learnability_goes_on_past_a_failed_run(tmp_path, capsys):
     again next time; the sweep's exit status says so."""
     learn = load_script("learnability")
     fake = tmp_path / "python"  # imports benchmarl (the probe), fails every training run
-    fake.write_text("#!/bin/sh\n[ \"$1\" = -c ] && exit 0\nexit 3\n")
+    fake.write_text('#!/bin/sh\n[ "$1" = -c ] && exit 0\nexit 3\n')
     fake.chmod(0o755)
     doc = tmp_path / "learnability.md"
     data = learn.data_file(doc, "bearing", "nominal")
