@@ -128,17 +128,15 @@ class Barrier:
     def observed_force(self, layout: ObservationLayout, obs: Array) -> Array:
         """Agent i's barrier force from its observation ``(..., size)`` → ``(..., d)``: the sum
         over its neighbour slots (r = q_j − q_i, w = q̇_j − q̇_i) of :meth:`pair_force`."""
-        if not layout.neighbours:
-            raise ValueError(
-                "the barrier senses other agents through the observation's neighbour slots: "
-                "build the env with neighbours=k (k ≥ 1; formation_envs.config)"
-            )
+        _require_slots(layout)
         f = layout.unpack_neighbours(np.asarray(obs, dtype=float))
         push = self.pair_force(-f["r"], -f["w"]) * f["mask"]
         return push.sum(axis=-2)
 
-    def check_sensing(self, sensing_radius: float) -> None:
-        """ValueError unless the env senses every agent within R (ρ ≥ R)."""
+    def check_sensing(self, layout: ObservationLayout, sensing_radius: float) -> None:
+        """ValueError unless an env of ``layout`` and ``sensing_radius`` senses every agent
+        within R: neighbour slots, and ρ ≥ R."""
+        _require_slots(layout)
         if sensing_radius < self.range:
             raise ValueError(
                 f"sensing_radius {sensing_radius:g} m is below the barrier range R = "
@@ -182,6 +180,14 @@ class Barrier:
             raise ValueError(f"energy must be finite and ≥ 0, got {energy!r}")
         return self.radius + 1.0 / (
             math.sqrt(2.0 * v / self.gain) + 1.0 / (self.range - self.radius)
+        )
+
+
+def _require_slots(layout: ObservationLayout) -> None:
+    if not layout.neighbours:
+        raise ValueError(
+            "the barrier senses other agents through the observation's neighbour slots: build "
+            "the env with neighbours=k (k ≥ 1, e.g. 'all'; formation_envs.config)"
         )
 
 

@@ -382,10 +382,5 @@ def _resolve_barrier(
         raise ValueError(
             f"barrier must be True, False or a baselines.barrier.Barrier, got {barrier!r}"
         )
-    if not layout.neighbours:
-        raise ValueError(
-            "barrier=… needs the env's neighbour slots: build the env with neighbours=k "
-            "(k ≥ 1, e.g. N − 1) so that every agent senses the agents near it"
-        )
-    barrier.check_sensing(float(cfg.sensing_radius))
+    barrier.check_sensing(layout, float(cfg.sensing_radius))
     return barrier

@@ -441,13 +441,14 @@ class Engine:
         conditions' noise and delay)."""
         cfg, sim = self.config, self.sim
         q, qdot = (sim.q, sim.qdot) if idx is None else (sim.q[idx], sim.qdot[idx])
-        block = neighbour_block(q, qdot, cfg.neighbours, cfg.sensing_radius, self._present(idx))
+        present = self._present(idx)
+        block = neighbour_block(q, qdot, cfg.neighbours, cfg.sensing_radius, present)
         out = np.empty((*obs.shape[:-1], self.layout.size), dtype=obs.dtype)
         out[..., : obs.shape[-1]] = obs
         with np.errstate(over="ignore"):
             out[..., obs.shape[-1] :] = block.reshape(*obs.shape[:-1], -1)
-        if self._removes:  # a removed agent observes nothing
-            out[~self._present(idx)] = 0.0
+        if present is not None:  # a removed agent observes nothing
+            out[~present] = 0.0
         return out
 
     def _obs_finite(self, obs: Array) -> bool:

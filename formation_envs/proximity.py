@@ -73,9 +73,8 @@ def neighbour_block(
     seen = (near <= radius * radius) & np.isfinite(near)  # ρ = inf: still not oneself
     if present is not None:
         seen &= present[:, :, None]  # a removed agent senses nothing
-    idx = order[..., None]
-    r = np.take_along_axis(rel, idx, axis=2)
-    w = np.take_along_axis(qdot[:, None, :, :] - qdot[:, :, None, :], idx, axis=2)
+    r = np.take_along_axis(rel, order[..., None], axis=2)
+    w = qdot[np.arange(b)[:, None, None], order] - qdot[:, :, None, :]  # q̇_j − q̇_i, (B, N, k, d)
     out[..., 0] = seen
     out[..., 1 : 1 + d] = np.where(seen[..., None], r, 0.0)
     out[..., 1 + d :] = np.where(seen[..., None], w, 0.0)

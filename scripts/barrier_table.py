@@ -66,8 +66,13 @@ def row(task: str, conditions: str, res: dict, n: int) -> tuple[str, dict]:
         f"| {task} | {conditions} | {n} | {t0.sum()} | **{t1.sum()}** | {c0.mean():.4g} | "
         f"{c1.mean():.4g} | {change:+.1%} | {worst:+.1%} |"
     )
-    stats = {"collisions": int(t1.sum()), "change": change, "worst": worst}
-    return cells, {**stats, "with": float(c1[safe].sum()), "without": float(c0[safe].sum())}
+    return cells, {
+        "collisions": int(t1.sum()),
+        "change": change,
+        "worst": worst,
+        "with": float(c1[safe].sum()),
+        "without": float(c0[safe].sum()),
+    }
 
 
 def section(progress: bool = True) -> str:
