@@ -224,3 +224,21 @@ def test_report_only_refuses_to_rebuild_committed_results_from_nothing(tmp_path,
         bench.main, argv, capsys, "--report-only: 9 of 9 runs are not finished", "--allow-missing"
     )
     assert doc.read_text() == "committed page" and data.read_text() == "committed rows"
+
+
+@pytest.mark.parametrize(
+    ("extra", "needles"),
+    [
+        (["--neighbours", "x"], ("neighbours must be an integer",)),
+        (["--neighbours", "9"], ("neighbours must lie in 0..3",)),
+        (["--collisions", "all"], ("--collisions", "invalid choice")),
+        (["--policy", "barrier", "--neighbours", "0"], ("neighbours=k",)),
+    ],
+)
+def test_evaluate_bad_proximity_options_are_named(extra, needles, capsys, no_episodes):
+    refused(ev.main, [*EVAL, *extra], capsys, *needles)
+
+
+def test_train_barrier_without_a_baseline_is_refused(tmp_path, capsys):
+    argv = train_args(tmp_path / "run", "--mode", "pure", "--barrier")
+    refused(train_main, argv, capsys, "--barrier", "--mode residual or passive")
