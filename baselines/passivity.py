@@ -5,22 +5,12 @@ For agent i the force is u_i = u^v_i + u^f_i (eq. (uc)) with
 * velocity tracking (internal feedback, eq. (uv) with the sign erratum fixed, docs/theory.md §3):
   u^v_i = + D^r_i v* − D^t ξ_i, ξ_i = q̇_i − v*;
 * formation (external feedback): u^f = − Σ_groups Jᵀ (e + D J q̇), i.e. per constraint slot of
-  agent i, in its own frame (r = q_j − q_i, w = q̇_j − q̇_i, see ``formation_envs.observation``):
-
-  =============  ========================================================  =========
-  type           force on agent i                                          paper eq.
-  =============  ========================================================  =========
-  displacement   (r − r*) + D^f w                                          (uy), (uc)
-  distance       r (|r|² − d*² + D^d rᵀw)                                  (cld)
-  bearing        P_r/|r| (unit(r) − s* + D^b P_r w/|r|)                    (clb)
-  angle, vertex  (g_b + g_c)(e + d^a ė)                                    (cla)
-  angle, other   −g_i (e + d^a ė)                                          (cla)
-  signed area    −½R(r1 − r2)(e + D^s ė), r1, r2 the next members          theory §6
-  =============  ========================================================  =========
-
-  with ė = R^a q̇ and g the angle Jacobian blocks of docs/theory.md §2. The printed (cla) lacks the
-  minus sign (and has a stray '++'); this is −∇ of the energy ½e², so H^cl is non-increasing.
-  A mix of types (eq. (clh), heterogeneous) is the sum of the per-type terms.
+  agent i, in its own frame (r = q_j − q_i, w = q̇_j − q̇_i, see ``formation_envs.observation``),
+  each slot's term by its type's compiled ``force_kernel``, beside its error in
+  ``formation_envs/constraints/<type>.py`` (displacement (r − r*) + D^f w, eqs. (uy), (uc);
+  distance r (e + D^d rᵀw), (cld); bearing P_r/|r| (e + D^b P_r w/|r|), (clb); angle
+  ∓g (e + d^a ė), (cla), whose printed form lacks the minus sign of −∇ ½e²; …). A mix of types
+  (eq. (clh), heterogeneous) is the sum of the per-type terms, so H^cl is non-increasing.
 
 Only the agent's own observation vector enters its force, so the controller is distributed.
 All functions are batched over any leading axes: observations ``(..., N, size)``.
@@ -29,87 +19,38 @@ All functions are batched over any leading axes: observations ``(..., N, size)``
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 
 import numpy as np
 
+from baselines import passivity_numba
 from baselines.barrier import Barrier, serve_first
 from baselines.gains import DAMPING_GAIN, Gains
 from baselines.stability import max_stable_dt, warn_if_unstable
-from formation_envs.constraints import REGISTRY
 from formation_envs.observation import ObservationLayout
 
-__all__ = ["DAMPING_GAIN", "FORCE_TERMS", "Gains", "PassivityController", "formation_force"]
+__all__ = ["DAMPING_GAIN", "Gains", "PassivityController", "formation_force"]
 
 Array = np.ndarray
 _sum = np.add.reduce  # np.sum without its Python-level dispatch (the same reduction)
 
 
-#: A type's force on the observing agent per slot: (slot fields of ``layout.unpack``, D) →
-#: (…, K, d), computed for every slot (the caller keeps the slots of that type).
-ForceTerm = Callable[[dict[str, Array], float], Array]
-
-#: The passivity law's per-slot force of each constraint type: the observing agent's rows of
-#: −Jᵀ(e + D J q̇), from its own relative measurements; each type's ``passivity_force``,
-#: beside its error in its module (``formation_envs/constraints/<type>.py``).
-FORCE_TERMS: dict[str, ForceTerm] = {
-    kind: spec.group_type.passivity_force for kind, spec in REGISTRY.items()
-}
-_BUILT_IN = dict(FORCE_TERMS)  # the terms the numba kernel repeats
-
-
 def formation_force(layout: ObservationLayout, obs: Array, gains: Gains) -> Array:
-    """u^f_i from observations ``(..., size)`` → ``(..., d)``: the sum over i's constraint slots,
-    each by its type's term in :data:`FORCE_TERMS` (damping from :meth:`Gains.damping`)."""
-    missing = [k for k in layout.kinds if k not in FORCE_TERMS]
-    if missing:
-        raise ValueError(f"no passivity law for constraint types {missing} (FORCE_TERMS)")
-    obs = np.asarray(obs)
+    """u^f_i from observations ``(..., size)`` → ``(..., d)``, in float64: the sum over i's
+    constraint slots, each by its type's compiled ``force_kernel`` (damping from
+    :meth:`Gains.damping`; the formation gain k_f scales every slot's error)."""
+    obs = np.asarray(obs, dtype=float)
     if gains.k_f != 1.0:  # k_f·e in every slot: the terms are linear in e, so k_f·(−Jᵀe)
         obs = obs.copy()
         slots = obs[..., layout.slots].reshape(*obs.shape[:-1], layout.max_degree, -1)
         slots[..., layout.slot_offsets["error"]] *= gains.k_f
         obs[..., layout.slots] = slots.reshape(*obs.shape[:-1], -1)
-    tables = _kernel_tables(layout, gains) if obs.dtype == np.float64 else None
-    if tables is not None and obs.ndim >= 2 and obs.size:
-        from baselines import passivity_numba
-
-        return passivity_numba.formation_force(obs, *tables)
-    f = layout.unpack(obs)
-    mask, kind = f["mask"], np.argmax(f["kind"], axis=-1)[..., None]
-    # only the types some slot has (the argmax of its one-hot, so an empty or failure-masked
-    # slot, all zeros, counts as type 0): every slot still gets exactly its own type's term,
-    # computed on the same arrays, and masked slots still multiply it (0·inf stays NaN)
-    present = np.flatnonzero(np.bincount(kind.reshape(-1), minlength=layout.n_kinds)).tolist()
-    if not present:  # no slots at all (an empty batch)
-        present = list(range(layout.n_kinds))
-    kinds = layout.kinds
-    terms = [FORCE_TERMS[kinds[c]](f, gains.damping(kinds[c])) for c in present]
-    # np.select(kind == c, terms) without its broadcast_arrays: its dtype (the default 0
-    # takes part), the last term everywhere, then each other type where it is the slot's
-    shape = np.broadcast_shapes(kind.shape, *(t.shape for t in terms))
-    forces = np.empty(shape, dtype=np.result_type(*terms, 0))
-    forces[...] = terms[-1]
-    for c, term in zip(present[:-1], terms[:-1], strict=True):
-        np.copyto(forces, term, where=kind == c)
-    return _sum(forces * mask, axis=-2)
-
-
-def _kernel_tables(layout: ObservationLayout, gains: Gains) -> tuple[Array, ...] | None:
-    """The numba kernel's tables (:mod:`baselines.passivity_numba`, the same numbers), or None
-    where numpy computes u^f: a 3-D layout, or a type whose term is not the built-in one."""
-    return _cached_tables(layout, gains) if _kernel_applies(layout) else None
-
-
-def _kernel_applies(layout: ObservationLayout) -> bool:
-    """Whether the numba kernel computes u^f for ``layout`` (:func:`_kernel_tables`)."""
-    return layout.dim == 2 and all(FORCE_TERMS.get(k) is _BUILT_IN.get(k) for k in layout.kinds)
+    return passivity_numba.formation_force(obs, layout.dim, *_tables(layout, gains))
 
 
 @functools.lru_cache(maxsize=32)
-def _cached_tables(layout: ObservationLayout, gains: Gains) -> tuple[Array, ...]:
-    from baselines import passivity_numba
-
+def _tables(layout: ObservationLayout, gains: Gains) -> tuple[Array, ...]:
+    """The compiled law's tables of ``layout`` and ``gains`` (:func:`passivity_numba.tables`)."""
     return passivity_numba.tables(layout, gains.damping)
 
 
@@ -232,9 +173,6 @@ class PassivityController:
         self.gains = Gains() if gains is None else gains
         if not isinstance(self.gains, Gains):
             raise ValueError(f"gains must be a baselines.Gains, got {type(gains).__name__}")
-        missing = [k for k in layout.kinds if k not in FORCE_TERMS]
-        if missing:
-            raise ValueError(f"no passivity law for constraint types {missing} (FORCE_TERMS)")
         if not isinstance(clip, bool | np.bool_):
             raise ValueError(f"clip must be True or False, got {clip!r}")
         self.friction = np.asarray(cfg.friction, dtype=float)  # nominal D^r_i (N,)
@@ -283,11 +221,9 @@ class PassivityController:
                 f"observations must be shaped (..., {n}, {self.layout.size}), got {obs.shape}"
             )
         barrier = self.barrier is not None
-        if friction is None and obs.size and self.gains.k_f == 1.0 and _kernel_applies(self.layout):
-            from baselines import passivity_numba  # the same numbers in one compiled pass
-
+        if friction is None and obs.size and self.gains.k_f == 1.0:  # one compiled pass
             if self._tables is None:  # once per controller: its layout and gains are fixed
-                self._tables = _cached_tables(self.layout, self.gains)
+                self._tables = _tables(self.layout, self.gains)
             u = passivity_numba.control(
                 obs, self._tables, self.layout.velocity_error.start, self._nominal_drive,
                 self.gains.D_t, None if barrier else self.action_scale,

@@ -120,13 +120,6 @@ class FormationSim:
         self._zoh: ZOHCoefficients | None = None
         self._zoh_tables: tuple[Array, ...] | None = None  # the ZOH kernel's (B, N) tables
         self._step_finite: bool | None = None  # the last step's finiteness, until a write
-        missing = kernels_numba.unsupported(formation)
-        if missing:
-            known = sorted(kernels_numba.KIND_CODES)
-            raise ConfigError(
-                f"the constraint types {missing} have no compiled error: add it to "
-                f"formation_envs/kernels_numba.py (it implements {known})"
-            )
         self._kernel = kernels_numba.Plan.build(formation, self.obs_builder)
 
     # -------------------------------------------------------------- state (read-only views)

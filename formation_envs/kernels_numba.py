@@ -4,13 +4,10 @@ compiled call, copy by copy (``prange`` over the copies from :data:`PARALLEL_MIN
 ``threads`` threads).
 
 The numpy formation and observation code is the tests' reference (``tests/oracle.py``, within
-round-off). This module keeps numpy's arithmetic order (no ``fastmath``, no FMA contraction):
-squared norms summed as numpy's ``einsum`` sums them (2-D: x₀² + x₁²; 3-D: (x₀² + x₂²) + x₁²,
-its two-lane order), sums over agents and constraints in numpy's pairwise order
-(:func:`_pairwise`), float32 observations rounded from the same float64 values
-(``tests/test_kernels_numba.py``). For H^cl = ½ Σ_i m_i |ξ_i|² + Σ_g w_g Σ |e|² (docs/theory.md
-§3), e per type (§2): displacement z − z*, distance |z|² − d*², bearing z/|z| − s*, angle cos θ
-− cos θ*, signed area ½ (q_j − q_i) × (q_k − q_i) − A*.
+round-off). H^cl = ½ Σ_i m_i |ξ_i|² + Σ_g w_g Σ |e|² (docs/theory.md §3), each constraint's e
+by its type's compiled formula (:mod:`formation_envs.constraints.dispatch`) from the legs
+r1 = q_o1 − q_a, r2 = q_o2 − q_a of its first member a; sums over agents and constraints in
+numpy's pairwise order (:func:`_pairwise`), no ``fastmath``.
 
 Importing this module loads (or, the first time, compiles) the kernels; compiled code is
 cached on disk (:mod:`formation_envs.jit`), so only the first process pays the compile time.
@@ -26,22 +23,13 @@ import numpy as np
 from numba import prange
 
 from formation_envs.constraints import KINDS, TINY, EdgeGroup
+from formation_envs.constraints.dispatch import ERROR
 from formation_envs.formation import Formation
 from formation_envs.jit import njit
 from formation_envs.observation import ObservationBuilder
 
 Array = np.ndarray
 
-#: The constraint types the kernels implement, each coded by its registry position (the
-#: registry is the one source of the order and the codes).
-KIND_CODES: dict[str, int] = {
-    kind: KINDS.index(kind)
-    for kind in ("displacement", "distance", "bearing", "angle", "signed_area")
-}
-#: The codes the kernels branch on (compile-time constants).
-DISPLACEMENT, DISTANCE, BEARING, ANGLE, SIGNED_AREA = (
-    KIND_CODES[k] for k in ("displacement", "distance", "bearing", "angle", "signed_area")
-)
 #: From this many copies on the kernel runs over the copies on ``threads`` threads (below, the
 #: serial kernel: a parallel launch costs more than it saves). On the idle 2-core machine two
 #: threads were 0.89x one thread at 32 copies and 1.08-1.47x from 1024 to 8192 (docs/benchmark.md,
@@ -57,23 +45,19 @@ ALL_PAIRS_MAX = 32
 _D, _K, _SIZE, _SLOT, _OFF_ERR, _OFF_R1, _OFF_R2, _HAS_O2, _SCALAR, _NPAIRS = range(10)
 
 
-def unsupported(formation: Formation) -> list[str]:
-    """The constraint types of ``formation`` the kernels do not implement."""
-    return [k for k in formation.groups if k not in KIND_CODES]
-
-
 @dataclass(frozen=True, eq=False)
 class Plan:
     """The tables of one formation the kernels read (built once per simulator).
 
-    ``cons`` (M, 4): kind code and members (tail, head | vertex, b, c | i, j, k) of every
-    constraint, groups in formation order; ``ctarget`` (M, d): z*, (d*², 0…), s*, (cos θ*, 0…)
-    or (A*, 0…); ``groups`` (G, 3): kind code, first constraint, count; ``gweight`` (G,): w_g;
+    ``cons`` (M, 4): kind code and members of every constraint (``kernel_table``: the first
+    member, then the ends of r1 and r2), groups in formation order; ``ctarget`` (M, 3): the
+    first member's slot target; ``groups`` (G, 4): kind code, first constraint, count, whether
+    the error is a vector; ``gweight`` (G,): w_g;
     ``pairs`` (P, 2): sensing pairs; ``rows`` (R, 5): the observation's stacked error rows
     (source: 0 a constraint's error, 1 an incidence's own slot error; then the constraint or
-    kind code, agent, other1, other2), ``rvertex``/``rtarget`` (R,) their is_vertex and target
-    (incidence rows); ``slots`` (N·K, 3): other1, other2, error row of every slot and
-    ``sign`` (N·K,) its error sign. Observation entry k of agent row (N·size) is
+    kind code, agent, other1, other2), ``rvertex`` (R,) and ``rtarget`` (R, 3) their is_vertex
+    and slot target (incidence rows); ``slots`` (N·K, 3): other1, other2, error row of every
+    slot and ``sign`` (N·K,) its error sign. Observation entry k of agent row (N·size) is
     ``src[plus[k]] − src[minus[k]]``, ``src`` = [0 | the static observation (``src0``) | q | q̇
     | ξ | the signed error field of every slot (N·K·d)], x − 0 = x exactly. ``corder`` (M,):
     the position in ``formation.constraints`` of every constraint of ``cons`` (where its |e|
@@ -122,25 +106,13 @@ class Plan:
         cons, ctarget, groups, gweight = [], [], [], []
         start = {}
         for kind, g in formation.groups.items():
-            code = KIND_CODES[kind]
+            code = KINDS.index(kind)
             start[kind] = len(cons)
-            groups.append((code, len(cons), g.size))
+            groups.append((code, len(cons), g.size, g.spec_type.vector_error))
             gweight.append(g.spec_type.energy_weight)
-            if isinstance(g, EdgeGroup):
-                members = np.stack([g.tail, g.head, g.head], axis=1)
-                target = g._target_sq if kind == "distance" else g.target
-            elif kind == "angle":
-                members = np.stack([g.vertex, g.b, g.c], axis=1)
-                target = g.target
-            else:
-                members = np.stack([g.i, g.j, g.k], axis=1)
-                target = g.target
-            for m in range(g.size):
-                cons.append((code, *members[m].tolist()))
-                t = np.zeros(d)
-                tm = np.asarray(target[m], dtype=float).reshape(-1)
-                t[: tm.size] = tm
-                ctarget.append(t)
+            members, target = g.kernel_table()
+            cons.extend((code, *row) for row in members.tolist())
+            ctarget.extend(target)
         plan = builder._plan
         rows, rvertex, rtarget = [], [], []
         for kind, inc, _ in plan.blocks:
@@ -149,13 +121,15 @@ class Plan:
                 for m in range(g.size):
                     rows.append((0, start[kind] + m, 0, 0, 0))
                     rvertex.append(False)
-                    rtarget.append(0.0)
+                    rtarget.append(np.zeros(3))
             else:
                 for r in range(len(inc.agent)):
                     a, o1, o2 = int(inc.agent[r]), int(inc.other1[r]), int(inc.other2[r])
-                    rows.append((1, KIND_CODES[kind], a, o1, o2))
+                    rows.append((1, KINDS.index(kind), a, o1, o2))
                     rvertex.append(bool(inc.is_vertex[r]))
-                    rtarget.append(float(inc.target[r, 0]))
+                    t = np.zeros(3)
+                    t[:d] = inc.target[r]
+                    rtarget.append(t)
         lay = builder.layout
         off = lay.slot_offsets
         # the kernel writes a slot as [static fields | error | r1 | w1 | r2 | w2], each d wide
@@ -183,13 +157,13 @@ class Plan:
         return cls(
             meta=meta,
             cons=np.array(cons, dtype=np.int64).reshape(-1, 4),
-            ctarget=np.array(ctarget, dtype=float).reshape(-1, d),
-            groups=np.array(groups, dtype=np.int64).reshape(-1, 3),
+            ctarget=np.array(ctarget, dtype=float).reshape(-1, 3),
+            groups=np.array(groups, dtype=np.int64).reshape(-1, 4),
             gweight=np.array(gweight, dtype=float),
             pairs=np.ascontiguousarray(pairs, dtype=np.int64).reshape(-1, 2),
             rows=np.array(rows, dtype=np.int64).reshape(-1, 5),
             rvertex=np.array(rvertex, dtype=np.bool_),
-            rtarget=np.array(rtarget, dtype=float),
+            rtarget=np.array(rtarget, dtype=float).reshape(-1, 3),
             slots=np.stack([plan.other1, other2, plan.err_index], axis=1).astype(np.int64),
             sign=np.ascontiguousarray(sign, dtype=float),
             src0=src0,
@@ -340,14 +314,6 @@ def _sq(x0: float, x1: float, x2: float, d: int) -> float:
     return (x0 * x0 + x2 * x2) + x1 * x1
 
 
-@njit
-def _sq_seq(x0: float, x1: float, x2: float, d: int) -> float:
-    """|x|² as ``np.add.reduce`` over the last axis sums it (left to right)."""
-    if d == 2:
-        return x0 * x0 + x1 * x1
-    return (x0 * x0 + x1 * x1) + x2 * x2
-
-
 @njit(inline="always")
 def floor_tiny(x: float) -> float:
     """``np.maximum(x, TINY)``: NaN stays NaN."""
@@ -366,6 +332,16 @@ def pair_distance(q, b: int, i: int, j: int, d: int) -> float:
             q[b, j, 2] - q[b, i, 2] if d == 3 else 0.0,
             d,
         )
+    )
+
+
+@njit(inline="always")
+def _leg(q, b: int, i: int, j: int, d: int):
+    """q_j − q_i of copy b as a 3-tuple."""
+    return (
+        q[b, j, 0] - q[b, i, 0],
+        q[b, j, 1] - q[b, i, 1],
+        q[b, j, 2] - q[b, i, 2] if d == 3 else 0.0,
     )
 
 
@@ -450,36 +426,14 @@ def _copies(
         first = True
         for g in range(groups.shape[0]):
             code, first_m, cnt = groups[g, 0], groups[g, 1], groups[g, 2]
-            vector = code == DISPLACEMENT or code == BEARING
+            vector = groups[g, 3] == 1
             for m in range(first_m, first_m + cnt):
                 a, h, c = cons[m, 1], cons[m, 2], cons[m, 3]
-                if code == DISPLACEMENT or code == DISTANCE or code == BEARING:  # edge z
-                    z0 = q[b, h, 0] - q[b, a, 0]
-                    z1 = q[b, h, 1] - q[b, a, 1]
-                    z2 = q[b, h, 2] - q[b, a, 2] if d == 3 else 0.0
-                    if code == DISPLACEMENT:
-                        err[m, 0] = z0 - ctarget[m, 0]
-                        err[m, 1] = z1 - ctarget[m, 1]
-                        if d == 3:
-                            err[m, 2] = z2 - ctarget[m, 2]
-                    elif code == DISTANCE:
-                        err[m, 0] = _sq(z0, z1, z2, d) - ctarget[m, 0]
-                    else:
-                        r = max(np.sqrt(_sq(z0, z1, z2, d)), TINY)
-                        err[m, 0] = z0 / r - ctarget[m, 0]
-                        err[m, 1] = z1 / r - ctarget[m, 1]
-                        if d == 3:
-                            err[m, 2] = z2 / r - ctarget[m, 2]
-                elif code == ANGLE:  # angle at a between h (= b) and c, 2-D
-                    u0, u1 = q[b, h, 0] - q[b, a, 0], q[b, h, 1] - q[b, a, 1]
-                    w0, w1 = q[b, c, 0] - q[b, a, 0], q[b, c, 1] - q[b, a, 1]
-                    ru = max(np.sqrt(u0 * u0 + u1 * u1), TINY)
-                    rw = max(np.sqrt(w0 * w0 + w1 * w1), TINY)
-                    err[m, 0] = ((u0 / ru) * (w0 / rw) + (u1 / ru) * (w1 / rw)) - ctarget[m, 0]
-                else:  # signed area of (a, h, c) = (i, j, k), 2-D
-                    u0, u1 = q[b, h, 0] - q[b, a, 0], q[b, h, 1] - q[b, a, 1]
-                    w0, w1 = q[b, c, 0] - q[b, a, 0], q[b, c, 1] - q[b, a, 1]
-                    err[m, 0] = 0.5 * (u0 * w1 - u1 * w0) - ctarget[m, 0]
+                e = ERROR(
+                    code, _leg(q, b, a, h, d), _leg(q, b, a, c, d),
+                    (ctarget[m, 0], ctarget[m, 1], ctarget[m, 2]), True, d,
+                )  # fmt: skip
+                err[m, 0], err[m, 1], err[m, 2] = e
                 if vector:
                     mag = np.sqrt(_sq(err[m, 0], err[m, 1], err[m, 2], d))
                 else:
@@ -545,18 +499,11 @@ def _copies(
                 rv[r, 0], rv[r, 1], rv[r, 2] = err[m, 0], err[m, 1], err[m, 2]
                 continue
             a, o1, o2 = rows[r, 2], rows[r, 3], rows[r, 4]
-            r10, r11 = q[b, o1, 0] - q[b, a, 0], q[b, o1, 1] - q[b, a, 1]
-            r20, r21 = q[b, o2, 0] - q[b, a, 0], q[b, o2, 1] - q[b, a, 1]
-            if rows[r, 1] == ANGLE:  # angle from a member: cos ∠(va, vb) − cos θ*
-                if rvertex[r]:
-                    a0, a1, b0, b1 = r10, r11, r20, r21
-                else:
-                    a0, a1, b0, b1 = -r10, -r11, r20 - r10, r21 - r11
-                na = max(np.sqrt(_sq_seq(a0, a1, 0.0, 2)), TINY)
-                nb = max(np.sqrt(_sq_seq(b0, b1, 0.0, 2)), TINY)
-                rv[r, 0] = ((a0 / na) * (b0 / nb) + (a1 / na) * (b1 / nb)) - rtarget[r]
-            else:  # signed area: ½ r1 × r2 − A*
-                rv[r, 0] = 0.5 * (r10 * r21 - r11 * r20) - rtarget[r]
+            e = ERROR(
+                rows[r, 1], _leg(q, b, a, o1, d), _leg(q, b, a, o2, d),
+                (rtarget[r, 0], rtarget[r, 1], rtarget[r, 2]), rvertex[r], d,
+            )  # fmt: skip
+            rv[r, 0], rv[r, 1], rv[r, 2] = e
         # the source vector of this copy: q, q̇, ξ and every slot's signed error field, beside
         # the template (filled once); then every observation entry is src[plus] − src[minus]
         for i in range(n):

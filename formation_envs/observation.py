@@ -27,7 +27,7 @@ or not they share a constraint with i.
 
 For an angle the "others" are (b, c) when i is the vertex, and (vertex, the remaining member)
 otherwise. Edge constraints put the other endpoint j in r1. Each type's module defines its
-target and error fields (``observed_by``, ``slot_error``); the table lists the original four.
+target and error fields (``observed_by``, ``error_kernel``); the table lists the original four.
 
 The kind one-hot has one column per registered type in registration order, up to the last type
 the formation uses and never fewer than :data:`BASE_KIND_COLUMNS` (the four original types): a
@@ -41,7 +41,8 @@ from functools import cached_property
 
 import numpy as np
 
-from formation_envs.constraints import KINDS, REGISTRY, EdgeGroup, Incidence, gather
+from formation_envs.constraints import KINDS, EdgeGroup, Incidence, gather
+from formation_envs.constraints.dispatch import slot_errors
 from formation_envs.formation import Formation
 
 Array = np.ndarray
@@ -201,25 +202,6 @@ def build_incidences(formation: Formation) -> Incidences:
         target=np.array(cols[6], dtype=float),
         constraint=np.array(cols[7], dtype=np.intp),
     )
-
-
-def slot_error(
-    layout_dim: int, kind: Array, is_vertex: Array, target: Array, r1: Array, r2: Array
-) -> Array:
-    """The ``error`` field from relative measurements, batched over leading axes (…, R):
-    each row by its type's ``slot_error`` (``kind`` indexes :data:`KINDS`)."""
-    err = np.zeros(r1.shape[:-1] + (layout_dim,))
-    for k in np.unique(kind).tolist():
-        rows = np.flatnonzero(kind == k)
-        group = REGISTRY[KINDS[k]].group_type
-        e = group.slot_error(
-            target[..., rows, :], is_vertex[rows], r1[..., rows, :], r2[..., rows, :]
-        )
-        if e.ndim == r1.ndim:
-            err[..., rows, :] = e
-        else:  # scalar error: the field is (e, 0, …)
-            err[..., rows, 0] = e
-    return err
 
 
 @dataclass(frozen=True)
@@ -436,7 +418,7 @@ class ObservationBuilder:
         r1, w1, r2, w2 = self.relative(q, qdot) if relative is None else relative
         rows = np.broadcast_to(self._static, (bsz, *self._static.shape)).copy()
         off = lay.slot_offsets
-        rows[..., off["error"]] = slot_error(d, inc.kind, inc.is_vertex, inc.target, r1, r2)
+        rows[..., off["error"]] = slot_errors(inc.kind, inc.is_vertex, inc.target, r1, r2)
         rows[..., off["r1"]] = r1
         rows[..., off["w1"]] = w1
         rows[..., off["r2"]] = r2

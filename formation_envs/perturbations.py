@@ -20,10 +20,10 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from formation_envs.conditions import FAILURE_WINDOW, Conditions
-from formation_envs.constraints import KINDS, REGISTRY, members
+from formation_envs.constraints import members
+from formation_envs.constraints.dispatch import slot_errors
 from formation_envs.dynamics import closed_loop_hamiltonian
 from formation_envs.formation import Formation
-from formation_envs.kernels_numba import KIND_CODES
 from formation_envs.observation import ObservationBuilder
 from formation_envs.seeding import stream_key, stream_normals
 
@@ -167,25 +167,9 @@ class Perturbations:
         self._obs_plan(builder)
 
     def _obs_plan(self, builder: ObservationBuilder) -> None:
-        """Tables of :meth:`observe` (once): the rows of ``builder.build_generic`` per
-        constraint type."""
-        inc = builder.inc
-        n_rows = len(inc.agent)
-        self._error_blocks = []  # (slot_error, its rows or None for all, target, is_vertex)
-        for k in np.unique(inc.kind).tolist():
-            rows = np.flatnonzero(inc.kind == k)
-            self._error_blocks.append(
-                (
-                    REGISTRY[KINDS[k]].group_type.slot_error,
-                    None if len(rows) == n_rows else rows,
-                    inc.target[rows],
-                    inc.is_vertex[rows],
-                )
-            )
+        """Tables of :meth:`observe` (once)."""
         self._slot_rows: dict[int, Array] = {}  # batch size -> (B, R, slot) with static fields
         self._kernel_plan: tuple[Array, ...] | None = None  # the numba observe's tables
-        #: whether the compiled observe implements every type (a newer type: the numpy path)
-        self._observe_kernel = set(self.config.formation.kinds) <= set(KIND_CODES)
         self._no_active = np.ones((1, len(self.config.formation.constraints)), dtype=bool)
         self._no_failed = np.zeros((1, self.n), dtype=bool)
         self._no_field = np.empty((0, self.n, self.d))  # the numba advance's "no such output"
@@ -313,7 +297,7 @@ class Perturbations:
         """Observations (B, N, size) with delay, noise and failure masks applied, in ``dtype``
         (computed in float64 by :mod:`formation_envs.perturbations_numba`; a type it lacks by
         numpy)."""
-        if self.backend == "numba" and self._observe_kernel:
+        if self.backend == "numba":
             return self._observe_numba(sim, steps, dtype)
         return self._observe_numpy(sim, steps).astype(dtype, copy=False)
 
@@ -355,19 +339,7 @@ class Perturbations:
             static = self.builder._static
             rows = self._slot_rows[bsz] = np.broadcast_to(static, (bsz, *static.shape)).copy()
         off = lay.slot_offsets
-        err = off["error"]
-        for slot_error, idx, target, is_vertex in self._error_blocks:
-            sel = slice(None) if idx is None else idx
-            e = slot_error(
-                target,
-                is_vertex,
-                r1 if idx is None else r1[:, idx],
-                r2 if idx is None else r2[:, idx],
-            )
-            if e.ndim == r1.ndim:
-                rows[:, sel, err] = e
-            else:  # scalar error: the field is (e, 0, …) (the zeros are static)
-                rows[:, sel, err.start] = e
+        rows[..., off["error"]] = slot_errors(inc.kind, inc.is_vertex, inc.target, r1, r2)
         rows[..., off["r1"]] = r1
         rows[..., off["w1"]] = w1
         rows[..., off["r2"]] = r2

@@ -9,25 +9,21 @@ The numpy code of :mod:`formation_envs.perturbations` is the tests' reference (w
 ``tests/test_kernels_numba.py``); this module keeps its arithmetic order (no ``fastmath``). Per
 incidence row (observing agent a, others o1, o2): r1 = (q_o1 − q_a) + σ n, w1 = (q̇_o1 − q̇_a) +
 σ n′ (and r2, w2; a pair's noise is shared by every slot that measures it, "no member" adds 0),
-the slot error of the row's type from the noisy r1, r2 (docs/conditions.md), the slot zeroed (×
+the slot error of the row's type from the noisy r1, r2 by its compiled formula
+(:mod:`formation_envs.constraints.dispatch`; docs/conditions.md), the slot zeroed (×
 0) when one of the constraint's members has failed, the velocity error ξ_a = q̇_a − v* + σ n″
-from the true velocity. Sums over a vector's d entries add left to right from 0.0, as numpy's
-reductions over fewer than 8 entries do; sums over agents and constraints in numpy's pairwise
-order and squared norms in ``einsum``'s (:mod:`formation_envs.kernels_numba`).
+from the true velocity. Sums over agents and constraints add in numpy's pairwise order
+(:mod:`formation_envs.kernels_numba`).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from formation_envs.constraints import KINDS
+from formation_envs.constraints.compiled import load
+from formation_envs.constraints.dispatch import ERROR
 from formation_envs.jit import njit
 from formation_envs.kernels_numba import (
-    ANGLE,
-    BEARING,
-    DISPLACEMENT,
-    DISTANCE,
-    KIND_CODES,
     _max,
     _min,
     _pairwise,
@@ -107,31 +103,9 @@ def observe(
             for c in range(ssize):
                 slot[c] = static[r, c]
             # the slot error of the row's type from the (noisy) r1, r2
-            if code == DISPLACEMENT:  # r1 − z*
-                for c in range(d):
-                    slot[o_err + c] = r1[c] - target[r, c]
-            elif code == DISTANCE:  # |r1|² − d*²
-                sq = 0.0
-                for c in range(d):
-                    sq += r1[c] * r1[c]
-                slot[o_err] = sq - target[r, 0] * target[r, 0]
-            elif code == BEARING:  # unit(r1) − s*
-                sq = 0.0
-                for c in range(d):
-                    sq += r1[c] * r1[c]
-                nr = floor_tiny(np.sqrt(sq))
-                for c in range(d):
-                    slot[o_err + c] = r1[c] / nr - target[r, c]
-            elif code == ANGLE:  # cos ∠(va, vb) − cos θ*, 2-D
-                if vertex:
-                    a0, a1, b0, b1 = r1[0], r1[1], r2[0], r2[1]
-                else:
-                    a0, a1, b0, b1 = -r1[0], -r1[1], r2[0] - r1[0], r2[1] - r1[1]
-                na = floor_tiny(np.sqrt(0.0 + a0 * a0 + a1 * a1))
-                nb = floor_tiny(np.sqrt(0.0 + b0 * b0 + b1 * b1))
-                slot[o_err] = (0.0 + (a0 / na) * (b0 / nb) + (a1 / na) * (b1 / nb)) - target[r, 0]
-            else:  # ½ r1 × r2 − A*, 2-D
-                slot[o_err] = 0.5 * (r1[0] * r2[1] - r1[1] * r2[0]) - target[r, 0]
+            e = ERROR(code, load(r1, 0, d), load(r2, 0, d), load(target[r], 0, d), vertex == 1, d)
+            for c in range(d):
+                slot[o_err + c] = e[c]
             for c in range(d):
                 slot[o_r1 + c] = r1[c]
                 slot[o_w1 + c] = w1[c]
@@ -153,13 +127,10 @@ def observe(
 
 
 def plan(builder) -> tuple[Array, ...]:
-    """(rows, target, static) of :func:`observe` for an ``ObservationBuilder`` whose types are
-    all in :data:`formation_envs.kernels_numba.KIND_CODES` (the codes the kernel branches
-    on)."""
+    """(rows, target, static) of :func:`observe` for an ``ObservationBuilder``."""
     inc = builder.inc
-    codes = np.array([KIND_CODES[KINDS[k]] for k in inc.kind.tolist()], dtype=np.int64)
     rows = np.stack(
-        [inc.agent, inc.slot, codes, inc.is_vertex, inc.other1, inc.other2, inc.constraint],
+        [inc.agent, inc.slot, inc.kind, inc.is_vertex, inc.other1, inc.other2, inc.constraint],
         axis=1,
     ).astype(np.int64)
     target = np.ascontiguousarray(inc.target, dtype=np.float64)

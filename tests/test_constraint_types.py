@@ -12,7 +12,7 @@ import itertools
 import numpy as np
 import pytest
 
-from baselines.passivity import DAMPING_GAIN, FORCE_TERMS, Gains
+from baselines.passivity import DAMPING_GAIN, Gains
 from formation_envs import TASKS, Formation
 from formation_envs.constraints import KINDS, REGISTRY, ConstraintGroup, ConstraintSpec
 from formation_envs.observation import BASE_KIND_COLUMNS, ObservationBuilder, ObservationLayout
@@ -51,7 +51,7 @@ def test_registry_is_complete():
         assert issubclass(spec.group_type, ConstraintGroup)
         assert spec.group_type.spec_type is spec
         assert spec.energy_weight > 0
-        assert kind in FORCE_TERMS, f"baselines.passivity has no force term for {kind}"
+        assert callable(spec.error_kernel) and callable(spec.force_kernel)
         assert isinstance(Gains().damping(kind), float)
         assert DAMPING_GAIN[kind] in Gains.__dataclass_fields__
 

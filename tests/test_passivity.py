@@ -15,13 +15,13 @@ import importlib
 
 import numpy as np
 import pytest
+from passivity_reference import FORCE_TERMS
 from scipy.spatial import Delaunay
 
 from baselines import Gains, PassivityController, formation_force, velocity_force
 from baselines.analysis import env_vs_ode
 from baselines.metrics import H_RTOL, episode_metrics
 from baselines.paper import EXAMPLES, printed_distance_constraints
-from baselines.passivity import FORCE_TERMS
 from baselines.reference import closed_loop_force
 from baselines.rollout import rollout
 from formation_envs import Bearing, Displacement, Distance, Formation
@@ -491,10 +491,10 @@ def test_controller_speaks_the_normalised_action_space(task):
 @pytest.mark.parametrize("task", sorted(TASKS))
 @pytest.mark.parametrize("dtype", [np.float64, np.float32])
 def test_formation_force_is_the_all_types_select_bit_for_bit(task, dtype):
-    """formation_force evaluates only the types its slots have (float64: the numba kernel where
-    numba is installed); the result is, bit for bit, the np.select over every registered type's
-    term, also for empty and failure-masked slots (all-zero one-hot: type 0) and non-finite
-    entries (a masked inf slot gives 0·inf = NaN)."""
+    """formation_force (compiled, float64) is, bit for bit, the np.select over every registered
+    type's numpy reference term, also for empty and failure-masked slots (all-zero one-hot:
+    type 0) and non-finite entries (a masked inf slot gives 0·inf = NaN); float32 observations
+    are computed in float64."""
     cfg = make_config(task, conditions="hard", max_steps=8)
     eng = Engine(cfg, 4)
     for c in range(4):
@@ -509,7 +509,7 @@ def test_formation_force_is_the_all_types_select_bit_for_bit(task, dtype):
     bad[hit] = rng.choice(np.array([np.inf, -np.inf, np.nan, -0.0], dtype), hit.size)
     with np.errstate(all="ignore"):  # the inf/NaN entries are the point
         for obs in (good, bad.reshape(good.shape)):
-            f = lay.unpack(obs)
+            f = lay.unpack(obs.astype(np.float64))
             kind = np.argmax(f["kind"], axis=-1)[..., None]
             terms = [FORCE_TERMS[k](f, gains.damping(k)) for k in lay.kinds]
             want = np.sum(np.select([kind == c for c in range(lay.n_kinds)], terms) * f["mask"], -2)

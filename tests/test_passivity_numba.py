@@ -1,20 +1,19 @@
-"""The numba kernel of the passivity law's formation force (baselines.passivity_numba) gives
-the numpy terms' numbers bit for bit on every task and preset, on states along closed-loop
-episodes under "hard" and on perturbed measurements; formation_force uses it only where it
-applies."""
+"""The compiled passivity law (baselines.passivity_numba, each slot by its type's compiled
+force term) gives the numpy reference's numbers (tests/passivity_reference.py) bit for bit in 2-D
+on every task and preset, on states along closed-loop episodes under "hard" and on perturbed
+measurements, and within round-off in 3-D."""
 
 from __future__ import annotations
 
 import numpy as np
+import passivity_reference
 import pytest
 from test_passivity import same_numbers
 
-import baselines.passivity as passivity
-from baselines import Gains, PassivityController, formation_force
+from baselines import Gains, PassivityController, formation_force, velocity_force
 from formation_envs import TASKS
 from formation_envs.config import make_config
 from formation_envs.engine import Engine
-from formation_envs.observation import ObservationLayout
 
 pytest.importorskip("numba", reason="the kernel needs numba")
 
@@ -22,14 +21,7 @@ PRESETS = [(t, p) for t in sorted(TASKS) for p in sorted(TASKS[t].presets)]
 GAINS = Gains(D_f=1.3, D_d=0.7, D_b=1.1, d_a=2.5, D_s=0.9)  # a distinct D per type
 
 
-def numpy_force(layout, obs, gains):
-    """formation_force on the numpy path (the reference)."""
-    saved = passivity._kernel_tables
-    passivity._kernel_tables = lambda *_: None
-    try:
-        return formation_force(layout, obs, gains)
-    finally:
-        passivity._kernel_tables = saved
+numpy_force = passivity_reference.formation_force
 
 
 def closed_loop_observations(task: str, preset: str, steps: int = 40) -> tuple:
@@ -53,7 +45,6 @@ def closed_loop_observations(task: str, preset: str, steps: int = 40) -> tuple:
 @pytest.mark.parametrize(("task", "preset"), PRESETS)
 def test_kernel_equals_numpy_bit_for_bit(task, preset):
     layout, obs = closed_loop_observations(task, preset)
-    assert passivity._kernel_tables(layout, GAINS) is not None  # the kernel runs here
     got, want = formation_force(layout, obs, GAINS), numpy_force(layout, obs, GAINS)
     assert got.shape == want.shape and got.tobytes() == want.tobytes()
     # measurements far from the episode's: every field but the one-hots, masks and is_vertex
@@ -84,34 +75,31 @@ def test_kernel_on_non_finite_and_signed_zero_entries():
     assert np.isnan(want).any() and same_numbers(got, want)
 
 
-def test_where_numpy_computes(monkeypatch):
-    """numpy's path for float32 input, a 3-D layout and a replaced force term (the kernel is
-    not called); the kernel's otherwise."""
-    from baselines import passivity_numba
-
-    layout, obs = closed_loop_observations("distance", "paper", steps=8)
-    want = numpy_force(layout, obs, GAINS)
-    kernel, calls = passivity_numba.formation_force, []
-    monkeypatch.setattr(
-        passivity_numba, "formation_force", lambda *a: calls.append(1) or kernel(*a)
-    )
-    formation_force(layout, obs, GAINS)
-    assert calls == [1]
-    formation_force(layout, obs.astype(np.float32), GAINS)  # float32 terms: numpy's
-    layout3 = ObservationLayout(3, layout.max_degree, layout.n_kinds)
-    formation_force(layout3, np.zeros((2, 3, layout3.size)), GAINS)
-    monkeypatch.setitem(
-        passivity.FORCE_TERMS, "distance", lambda f, d: passivity._BUILT_IN["distance"](f, d)
-    )
-    assert formation_force(layout, obs, GAINS).tobytes() == want.tobytes()
-    assert calls == [1]
+@pytest.mark.parametrize("task", ["displacement", "distance", "bearing"])
+def test_kernel_in_3d_and_on_float32(task):
+    """3-D formations (the edge types) within round-off of the reference, float32 observations
+    as their float64 values."""
+    cfg = make_config(task, n_agents=5, dim=3, conditions="hard", max_steps=12)
+    eng = Engine(cfg, 3)
+    for c in range(3):
+        eng.seed(40 + c, c)
+    eng.reset()
+    rng = np.random.default_rng(2)
+    for _ in range(8):
+        eng.step(rng.uniform(-1.0, 1.0, (3, cfg.n_agents, 3)))
+    obs = eng.last_obs
+    got, want = formation_force(cfg.layout, obs, GAINS), numpy_force(cfg.layout, obs, GAINS)
+    assert got.shape == (3, cfg.n_agents, 3) and np.abs(want).max() > 0
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12 * np.abs(want).max())
+    assert formation_force(cfg.layout, obs.astype(np.float64), GAINS).tobytes() == got.tobytes()
 
 
 @pytest.mark.parametrize(("task", "preset"), PRESETS)
-def test_controller_batch_is_numpys_bit_for_bit(task, preset, monkeypatch):
+def test_controller_batch_is_numpys_bit_for_bit(task, preset):
     """PassivityController.batch in one compiled pass (u^v + u^f, the action scale, the clip to
-    the action space) equals its numpy path: float32 and float64 observations, normalised
-    actions, the printed sign, clipping off, and forces far beyond the bounds."""
+    the action space) equals the numpy velocity term plus the reference u^f, scaled and
+    clipped by numpy: float32 and float64 observations, normalised actions, the printed sign,
+    clipping off, and forces far beyond the bounds."""
     layout, obs = closed_loop_observations(task, preset, steps=12)
     big = obs.copy()
     big[..., layout.velocity_error] *= 1e3  # |u| far beyond max_force: the clip binds
@@ -126,8 +114,11 @@ def test_controller_batch_is_numpys_bit_for_bit(task, preset, monkeypatch):
         ctrl = PassivityController.from_config(cfg, GAINS, **ctrl_kw)  # D^r v* ≠ 0
         for o in (obs, big, obs.astype(np.float32)):
             got = ctrl.batch(o)
-            with monkeypatch.context() as m:  # numpy's path
-                m.setattr(passivity, "_kernel_applies", lambda layout: False)
-                want = ctrl.batch(o)
+            o64 = o.astype(np.float64)
+            u = velocity_force(
+                layout, o64, GAINS, ctrl.friction, ctrl.target_velocity,
+                printed_sign=ctrl.printed_sign,
+            ) + numpy_force(layout, o64, GAINS)  # fmt: skip
+            want = ctrl._finish(o64, u)
             assert got.shape == want.shape and got.tobytes() == want.tobytes(), (cfg_kw, ctrl_kw)
     assert np.abs(PassivityController.from_config(cfg, GAINS).batch(big)).max() == cfg.max_force

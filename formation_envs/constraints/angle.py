@@ -8,12 +8,13 @@ rotations and uniform scaling.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from typing import ClassVar
 
 import numpy as np
 
+from formation_envs.constraints import compiled as vec
 from formation_envs.constraints.base import ConstraintGroup, ConstraintSpec
 from formation_envs.constraints.kernels import (
     TINY,
@@ -24,11 +25,8 @@ from formation_envs.constraints.kernels import (
     norm,
     project,
     scatter_add,
-    slot_dot,
-    slot_project,
-    slot_unit_and_norm,
-    unit,
 )
+from formation_envs.jit import njit
 
 Array = np.ndarray
 
@@ -107,40 +105,38 @@ class AngleGroup(ConstraintGroup):
         jac[:, idx, self.c, :] += gc
         return jac.reshape(bsz, m, n_agents * d)
 
-    @staticmethod
-    def passivity_force(f: dict[str, Array], damping: float) -> Array:
-        """The passivity law's force on the observing agent per slot (``f``: the slot fields of
-        ``ObservationLayout.unpack``): ∓g (e + d^a ė), paper eq. (cla) with the erratum's
-        minus sign: (g_b + g_c)τ at the vertex, −g_i τ at the other members."""
-        r1, w1, r2, w2 = f["r1"], f["w1"], f["r2"], f["w2"]
-        # u = vector from the vertex to this agent's "self" member, v = to the third member
-        vertex = f["is_vertex"] > 0.5
-        u_vec = np.where(vertex, r1, -r1)
-        v_vec = np.where(vertex, r2, r2 - r1)
-        du = np.where(vertex, w1, -w1)  # velocity of the u-end relative to the vertex
-        dv = np.where(vertex, w2, w2 - w1)
-        su, nu = slot_unit_and_norm(u_vec)
-        sv, nv = slot_unit_and_norm(v_vec)
-        gu = slot_project(su, sv) / nu
-        gv = slot_project(sv, su) / nv
-        edot = slot_dot(gu, du) + slot_dot(gv, dv)
-        tau = f["error"][..., :1] + damping * edot
-        return np.where(vertex, (gu + gv) * tau, -gu * tau)
 
-    @staticmethod
-    def slot_error(target: Array, is_vertex: Array, r1: Array, r2: Array) -> Array:
-        """cos θ − cos θ* seen from a member: at the vertex cos ∠(r1, r2); otherwise the
-        vertex sits at r1 and the angle is cos ∠(−r1, r2 − r1). ``target`` (…, R, d) holds
-        (cos θ*, 0, …)."""
-        return angle_error(is_vertex, target[..., 0], r1, r2)
+@njit(inline="always")
+def _legs(r1, r2, vertex):
+    """The vectors from the vertex to this member's end (u) and to the third member (v): at the
+    vertex (r1, r2); elsewhere the vertex sits at r1, so (−r1, r2 − r1)."""
+    if vertex:
+        return r1, r2
+    return vec.neg(r1), vec.sub(r2, r1)
 
 
-def angle_error(is_vertex: Array, target: Array, r1: Array, r2: Array) -> Array:
-    """cos θ − cos θ* seen from an angle's member, batched over (…, R): at the vertex
-    cos ∠(r1, r2); otherwise the vertex sits at r1 and the angle is cos ∠(−r1, r2 − r1)."""
-    va = np.where(is_vertex[:, None], r1, -r1)
-    vb = np.where(is_vertex[:, None], r2, r2 - r1)
-    return np.sum(unit(va) * unit(vb), axis=-1) - target
+@njit(inline="always")
+def error(r1, r2, target, vertex, d):
+    """e = cos θ − cos θ* seen from a member, cos θ = cos ∠(u, v) (``target``: (cos θ*, 0))."""
+    u, v = _legs(r1, r2, vertex)
+    cos = vec.dot(vec.divide(u, vec.norm_floor(u, 2)), vec.divide(v, vec.norm_floor(v, 2)), 2)
+    return (cos - target[0], 0.0, 0.0)
+
+
+@njit(inline="always")
+def force(e, r1, w1, r2, w2, vertex, damping, d):
+    """∓g (e + d^a ė), paper eq. (cla) with the erratum's minus sign: (g_u + g_v)τ at the
+    vertex, −g_u τ at the other members, g_u = P_{s_u} s_v/|u|, ė = g_uᵀu̇ + g_vᵀv̇."""
+    u, v = _legs(r1, r2, vertex)
+    du, dv = _legs(w1, w2, vertex)
+    nu, nv = vec.norm_floor(u, 2), vec.norm_floor(v, 2)
+    su, sv = vec.divide(u, nu), vec.divide(v, nv)
+    gu = vec.divide(vec.project(su, sv, 2), nu)
+    gv = vec.divide(vec.project(sv, su, 2), nv)
+    tau = e[0] + damping * (vec.dot(gu, du, 2) + vec.dot(gv, dv, 2))
+    if vertex:
+        return vec.scale((gu[0] + gv[0], gu[1] + gv[1], 0.0), tau)
+    return vec.scale(vec.neg(gu), tau)
 
 
 @dataclass(frozen=True)
@@ -159,6 +155,8 @@ class Angle(ConstraintSpec):
     damping_gain: ClassVar[str] = "d_a"
     dims: ClassVar[tuple[int, ...]] = (2,)
     group_type: ClassVar[type] = AngleGroup
+    error_kernel: ClassVar[Callable] = error
+    force_kernel: ClassVar[Callable] = force
 
     @property
     def legs(self) -> tuple[tuple[int, int], ...]:

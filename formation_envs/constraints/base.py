@@ -19,7 +19,7 @@ one registration line lists the types: they are read from the registry.
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
 from functools import cached_property
 from typing import Any, ClassVar
@@ -52,6 +52,8 @@ class ConstraintSpec(ABC):
         symbol: the constraint's symbol in figure labels (``d`` for d_1 …).
         damping_gain: the ``baselines.Gains`` field of its formation damping (``"D_d"`` …).
         dims: the dimensions d the type supports.
+        error_kernel, force_kernel: the type's compiled error and passivity force term, the
+            one home of both formulas (:mod:`formation_envs.constraints.compiled`).
     """
 
     kind: ClassVar[str]
@@ -67,6 +69,8 @@ class ConstraintSpec(ABC):
     damping_gain: ClassVar[str]
     dims: ClassVar[tuple[int, ...]] = (2, 3)
     group_type: ClassVar[type[ConstraintGroup]]
+    error_kernel: ClassVar[Callable]
+    force_kernel: ClassVar[Callable]
     target: Any
 
     # ------------------------------------------------------------------ structure
@@ -186,20 +190,6 @@ class ConstraintGroup(ABC):
         """∂e/∂q as a dense matrix (B, rows, N·d)."""
 
     # ------------------------------------------------------------------ observation
-    @staticmethod
-    @abstractmethod
-    def passivity_force(f: dict[str, Array], damping: float) -> Array:
-        """The passivity law's force on the observing agent per slot, (…, K, d), from the slot
-        fields ``f`` of ``ObservationLayout.unpack`` and the type's damping D: the agent's
-        rows of −Jᵀ(e + D J q̇) from its own relative measurements (``baselines.passivity``)."""
-
-    @staticmethod
-    @abstractmethod
-    def slot_error(target: Array, is_vertex: Array, r1: Array, r2: Array) -> Array:
-        """The observation's error field from a member's relative measurements r1, r2
-        (…, R, d) and its slot target (…, R, d): (…, R, d) for vector errors, else (…, R)
-        (the field is then (e, 0, …))."""
-
     def slot_rows(self, position: int, member: int) -> tuple[int, float]:
         """(row of :meth:`slot_error_rows`, sign) giving the error field of member number
         ``member`` of the group's constraint ``position``; default: one row per incidence."""
@@ -209,11 +199,26 @@ class ConstraintGroup(ABC):
         """The error fields the observation builder places, (B, rows[, d]).
 
         Default: one row per incidence (``rows``, this group's, in formation order), from the
-        member's own relative measurements (so the fast builder matches :meth:`slot_error`)."""
+        member's own relative measurements by the type's compiled ``error_kernel``."""
+        from formation_envs.constraints.dispatch import slot_errors  # needs the registry
+
         qa = gather(q, rows.agent)
         r1 = gather(q, rows.other1) - qa
         r2 = gather(q, rows.other2) - qa
-        return self.slot_error(rows.target, rows.is_vertex, r1, r2)
+        codes = np.full(len(rows.agent), kinds().index(self.spec_type.kind))
+        e = slot_errors(codes, rows.is_vertex, rows.target, r1, r2)
+        return e if self.spec_type.vector_error else e[..., 0]
+
+    def kernel_table(self) -> tuple[Array, Array]:
+        """The compiled step's rows of this group: members (M, 3) (the first member, then the
+        ends of r1 and r2; an edge repeats its head) and the first member's slot target (M, 3),
+        zero-padded."""
+        cols = [np.asarray(getattr(self, f), dtype=np.int64) for f in self.spec_type.member_fields]
+        members = np.stack((cols + [cols[-1]] * 3)[:3], axis=1)
+        target = np.zeros((self.size, 3))
+        flat = np.asarray(self.target, dtype=float).reshape(self.size, -1)
+        target[:, : flat.shape[1]] = flat
+        return members, target
 
 
 @dataclass(frozen=True)

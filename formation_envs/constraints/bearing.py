@@ -6,21 +6,17 @@ and uniform scaling.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import ClassVar
 
 import numpy as np
 
+from formation_envs.constraints import compiled as vec
 from formation_envs.constraints.base import EdgeGroup, EdgeSpec
 from formation_envs.constraints.displacement import _numeric
-from formation_envs.constraints.kernels import (
-    TINY,
-    norm,
-    project,
-    slot_project,
-    slot_unit_and_norm,
-    unit,
-)
+from formation_envs.constraints.kernels import TINY, norm, project
+from formation_envs.jit import njit
 
 Array = np.ndarray
 
@@ -45,17 +41,21 @@ class BearingGroup(EdgeGroup):
         s = z / r[..., None]
         return (np.eye(d) - s[..., :, None] * s[..., None, :]) / r[..., None, None]
 
-    @staticmethod
-    def passivity_force(f: dict[str, Array], damping: float) -> Array:
-        """The passivity law's force on the observing agent per slot (``f``: the slot fields of
-        ``ObservationLayout.unpack``): P_r/|r| (e + D^b P_r w/|r|), paper eq. (clb)."""
-        s1, n1 = slot_unit_and_norm(f["r1"])
-        return slot_project(s1, f["error"] + damping * slot_project(s1, f["w1"]) / n1) / n1
 
-    @staticmethod
-    def slot_error(target: Array, is_vertex: Array, r1: Array, r2: Array) -> Array:
-        """unit(r1) − target."""
-        return unit(r1) - target
+@njit(inline="always")
+def error(r1, r2, target, vertex, d):
+    """e = unit(r1) − s*."""
+    return vec.sub(vec.divide(r1, vec.norm_floor(r1, d)), target)
+
+
+@njit(inline="always")
+def force(e, r1, w1, r2, w2, vertex, damping, d):
+    """P_r/|r| (e + D^b P_r w/|r|), paper eq. (clb)."""
+    n1 = vec.norm_floor(r1, d)
+    s = vec.divide(r1, n1)
+    pw = vec.scale(vec.project(s, w1, d), damping)
+    g = (e[0] + pw[0] / n1, e[1] + pw[1] / n1, e[2] + pw[2] / n1)
+    return vec.divide(vec.project(s, g, d), n1)
 
 
 @dataclass(frozen=True)
@@ -72,6 +72,8 @@ class Bearing(EdgeSpec):
     symbol: ClassVar[str] = "s"
     damping_gain: ClassVar[str] = "D_b"
     group_type: ClassVar[type] = BearingGroup
+    error_kernel: ClassVar[Callable] = error
+    force_kernel: ClassVar[Callable] = force
 
     def check_target(self, dim: int) -> None:
         tgt = np.asarray(self.target, dtype=float) if _numeric(self.target) else None

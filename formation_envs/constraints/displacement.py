@@ -5,12 +5,15 @@ Error e = z − z*, energy ½|e|², J = the incidence map (J q̇ = ż). Invarian
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import ClassVar
 
 import numpy as np
 
+from formation_envs.constraints import compiled as vec
 from formation_envs.constraints.base import EdgeGroup, EdgeSpec
+from formation_envs.jit import njit
 
 Array = np.ndarray
 
@@ -31,16 +34,17 @@ class DisplacementGroup(EdgeGroup):
         bsz, e_count, d = z.shape
         return np.broadcast_to(np.eye(d), (bsz, e_count, d, d))
 
-    @staticmethod
-    def passivity_force(f: dict[str, Array], damping: float) -> Array:
-        """The passivity law's force on the observing agent per slot (``f``: the slot fields of
-        ``ObservationLayout.unpack``): (r − r*) + D^f w, paper eqs. (uy), (uc)."""
-        return f["error"] + damping * f["w1"]
 
-    @staticmethod
-    def slot_error(target: Array, is_vertex: Array, r1: Array, r2: Array) -> Array:
-        """r1 − target: the measured minus the desired q_j − q_i."""
-        return r1 - target
+@njit(inline="always")
+def error(r1, r2, target, vertex, d):
+    """e = r1 − z*: the measured minus the desired q_j − q_i."""
+    return vec.sub(r1, target)
+
+
+@njit(inline="always")
+def force(e, r1, w1, r2, w2, vertex, damping, d):
+    """(r − r*) + D^f w, paper eqs. (uy), (uc)."""
+    return (e[0] + damping * w1[0], e[1] + damping * w1[1], e[2] + damping * w1[2])
 
 
 @dataclass(frozen=True)
@@ -58,6 +62,8 @@ class Displacement(EdgeSpec):
     symbol: ClassVar[str] = "z"
     damping_gain: ClassVar[str] = "D_f"
     group_type: ClassVar[type] = DisplacementGroup
+    error_kernel: ClassVar[Callable] = error
+    force_kernel: ClassVar[Callable] = force
 
     def check_target(self, dim: int) -> None:
         tgt = np.asarray(self.target, dtype=float) if _numeric(self.target) else None

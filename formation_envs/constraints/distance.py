@@ -6,13 +6,16 @@ Invariant to translations and rotations.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import ClassVar
 
 import numpy as np
 
+from formation_envs.constraints import compiled as vec
 from formation_envs.constraints.base import EdgeGroup, EdgeSpec
-from formation_envs.constraints.kernels import einsum, slot_dot
+from formation_envs.constraints.kernels import einsum
+from formation_envs.jit import njit
 
 Array = np.ndarray
 
@@ -32,17 +35,17 @@ class DistanceGroup(EdgeGroup):
     def edge_block(self, z: Array) -> Array:
         return 2.0 * z[:, :, None, :]
 
-    @staticmethod
-    def passivity_force(f: dict[str, Array], damping: float) -> Array:
-        """The passivity law's force on the observing agent per slot (``f``: the slot fields of
-        ``ObservationLayout.unpack``): r (e + D^d rᵀw), paper eq. (cld)."""
-        r1 = f["r1"]
-        return r1 * (f["error"][..., :1] + damping * slot_dot(r1, f["w1"]))
 
-    @staticmethod
-    def slot_error(target: Array, is_vertex: Array, r1: Array, r2: Array) -> Array:
-        """|r1|² − d*² (the field is (e, 0, …); the target field is (d*, 0, …))."""
-        return np.sum(r1**2, axis=-1) - target[..., 0] ** 2
+@njit(inline="always")
+def error(r1, r2, target, vertex, d):
+    """e = |r1|² − d*² (the target field is (d*, 0, …), the error field (e, 0, …))."""
+    return (vec.dot(r1, r1, d) - target[0] * target[0], 0.0, 0.0)
+
+
+@njit(inline="always")
+def force(e, r1, w1, r2, w2, vertex, damping, d):
+    """r (e + D^d rᵀw), paper eq. (cld)."""
+    return vec.scale(r1, e[0] + damping * vec.dot(r1, w1, d))
 
 
 @dataclass(frozen=True)
@@ -61,6 +64,8 @@ class Distance(EdgeSpec):
     damping_gain: ClassVar[str] = "D_d"
     head_sign: ClassVar[float] = 1.0  # |z|² is the same from both ends
     group_type: ClassVar[type] = DistanceGroup
+    error_kernel: ClassVar[Callable] = error
+    force_kernel: ClassVar[Callable] = force
 
     def check_target(self, dim: int) -> None:
         try:

@@ -89,24 +89,3 @@ def as_scalar(value: object) -> float | None:
         return float(value)
     except (TypeError, ValueError):
         return None
-
-
-# -------------------------------------------------------------- slot vectors (..., d)
-_sum = np.add.reduce  # np.sum without its Python-level dispatch (the same reduction)
-
-
-def slot_dot(a: Array, b: Array) -> Array:
-    """aᵀb over the last axis, kept as (..., 1)."""
-    return _sum(a * b, axis=-1, keepdims=True)
-
-
-def slot_unit_and_norm(x: Array) -> tuple[Array, Array]:
-    """x/|x| and |x| (floored at :data:`TINY`) over the last axis; |x| = sqrt(Σ x²), as
-    ``np.linalg.norm`` computes it."""
-    r = np.maximum(np.sqrt(_sum(x * x, axis=-1, keepdims=True)), TINY)
-    return x / r, r
-
-
-def slot_project(s: Array, x: Array) -> Array:
-    """P_s x = x − s (sᵀx) for unit vectors s."""
-    return x - s * slot_dot(s, x)

@@ -11,12 +11,13 @@ reflections: added to a distance formation it removes the folded realisations (A
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from typing import ClassVar
 
 import numpy as np
 
+from formation_envs.constraints import compiled as vec
 from formation_envs.constraints.base import ConstraintGroup, ConstraintSpec
 from formation_envs.constraints.kernels import (
     as_scalar,
@@ -24,8 +25,8 @@ from formation_envs.constraints.kernels import (
     format_numbers,
     gather,
     scatter_add,
-    slot_dot,
 )
+from formation_envs.jit import njit
 
 Array = np.ndarray
 
@@ -110,23 +111,22 @@ class SignedAreaGroup(ConstraintGroup):
         jac[:, idx, self.k, :] += gk
         return jac.reshape(bsz, m, n_agents * d)
 
-    @staticmethod
-    def passivity_force(f: dict[str, Array], damping: float) -> Array:
-        """The passivity law's force on the observing agent per slot (``f``: the slot fields of
-        ``ObservationLayout.unpack``): −½R(r1 − r2)(e + D^s ė), ė = ½R(r2)ᵀw1 − ½R(r1)ᵀw2
-        (docs/theory.md §6), the agent's row of −Jᵀ(e + D^s J q̇), with r1, r2 the next two
-        members in cyclic order."""
-        r1, r2 = f["r1"], f["r2"]
-        rot1 = np.stack([r1[..., 1], -r1[..., 0]], axis=-1)
-        rot2 = np.stack([r2[..., 1], -r2[..., 0]], axis=-1)
-        edot = 0.5 * (slot_dot(rot2, f["w1"]) - slot_dot(rot1, f["w2"]))
-        return -0.5 * (rot1 - rot2) * (f["error"][..., :1] + damping * edot)
 
-    @staticmethod
-    def slot_error(target: Array, is_vertex: Array, r1: Array, r2: Array) -> Array:
-        """½ r1 × r2 − A*: the others are the next two members in cyclic order, so every
-        member sees the same oriented area. ``target`` (…, R, d) holds (A*, 0)."""
-        return 0.5 * cross(r1, r2) - target[..., 0]
+@njit(inline="always")
+def error(r1, r2, target, vertex, d):
+    """e = ½ r1 × r2 − A*: the others are the next two members in cyclic order, so every
+    member sees the same oriented area (``target``: (A*, 0))."""
+    return (0.5 * (r1[0] * r2[1] - r1[1] * r2[0]) - target[0], 0.0, 0.0)
+
+
+@njit(inline="always")
+def force(e, r1, w1, r2, w2, vertex, damping, d):
+    """−½R(r1 − r2)(e + D^s ė), ė = ½(R r2)ᵀw1 − ½(R r1)ᵀw2 (docs/theory.md §6): the
+    agent's row of −Jᵀ(e + D^s J q̇), with R the rotation by −90°."""
+    p = (r1[1], -r1[0], 0.0)  # R r1
+    q = (r2[1], -r2[0], 0.0)  # R r2
+    tau = e[0] + damping * (0.5 * (vec.dot(q, w1, 2) - vec.dot(p, w2, 2)))
+    return ((-0.5 * (p[0] - q[0])) * tau, (-0.5 * (p[1] - q[1])) * tau, 0.0)
 
 
 @dataclass(frozen=True)
@@ -146,6 +146,8 @@ class SignedArea(ConstraintSpec):
     damping_gain: ClassVar[str] = "D_s"
     dims: ClassVar[tuple[int, ...]] = (2,)
     group_type: ClassVar[type] = SignedAreaGroup
+    error_kernel: ClassVar[Callable] = error
+    force_kernel: ClassVar[Callable] = force
 
     @property
     def legs(self) -> tuple[tuple[int, int], ...]:
