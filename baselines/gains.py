@@ -4,37 +4,15 @@ circle."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import field, fields, make_dataclass
 
 import numpy as np
 
 from formation_envs.constraints import KINDS, REGISTRY
 
 
-@dataclass(frozen=True)
-class Gains:
-    """Controller gains; the defaults are the paper's Section 5 values (docs/theory.md §4).
-
-    Args:
-        D_t: velocity damping D^t_i = D_t · I_d of eq. (uv) (paper: diag(1, 1); for examples
-            2–5 the paper is silent and D^t = I is used, docs/paper_choices.md).
-        D_f: displacement damping D^f_j = D_f · I_d of eq. (vc) (paper: diag(1, 1)).
-        D_d: distance damping D^d_j of eq. (dcd)/(cld) (paper: 1).
-        D_b: bearing damping D^b_j = D_b · I_d of eq. (dcb)/(clb) (paper: diag(1, 1)).
-        d_a: angle damping d^a_l of eq. (dca)/(cla) (paper: 3).
-        D_s: signed-area damping D^s (docs/theory.md §6; not in the paper).
-        k_f: formation stiffness k_f multiplying the formation term −Jᵀe (1: the paper's law;
-            any k_f ≥ 0 keeps the loop passive with the energy ½ξᵀMξ + k_f·V, docs/theory.md
-            §3). Tuned values: :meth:`tuned`.
-    """
-
-    D_t: float = 1.0
-    D_f: float = 1.0
-    D_d: float = 1.0
-    D_b: float = 1.0
-    d_a: float = 3.0
-    D_s: float = 1.0
-    k_f: float = 1.0
+class _GainMethods:
+    """The methods of :class:`Gains` (whose fields are made from the constraint registry)."""
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -58,6 +36,37 @@ class Gains:
         from baselines.tuned import tuned_gains
 
         return tuned_gains(task, conditions)
+
+
+_VELOCITY_DOC = (
+    "velocity damping D^t_i = D_t · I_d of eq. (uv) (paper: diag(1, 1); for examples 2–5 the "
+    "paper is silent and D^t = I is used, docs/paper_choices.md)"
+)
+_STIFFNESS_DOC = (
+    "formation stiffness k_f multiplying the formation term −Jᵀe (1: the paper's law; any "
+    "k_f ≥ 0 keeps the loop passive with the energy ½ξᵀMξ + k_f·V, docs/theory.md §3). "
+    "Tuned values: :meth:`tuned`"
+)
+_GAINS = [
+    ("D_t", 1.0, _VELOCITY_DOC),
+    *((s.damping_gain, s.damping_default, s.damping_doc) for s in REGISTRY.values()),
+    ("k_f", 1.0, _STIFFNESS_DOC),
+]
+
+#: Controller gains, all ≥ 0; the defaults are the paper's Section 5 values (docs/theory.md §4):
+#: D_t, then each registered constraint type's formation damping (its spec's ``damping_gain``,
+#: with its default), then k_f.
+Gains = make_dataclass(
+    "Gains",
+    [(name, float, field(default=default)) for name, default, _ in _GAINS],
+    bases=(_GainMethods,),
+    frozen=True,
+    namespace={"__module__": __name__},
+)
+Gains.__doc__ = (
+    "Controller gains; the defaults are the paper's Section 5 values (docs/theory.md §4).\n\n"
+    "    Args:\n" + "".join(f"        {name}: {doc}.\n" for name, _, doc in _GAINS)
+)
 
 
 #: The :class:`Gains` field holding each constraint type's formation damping D (each type's

@@ -153,6 +153,8 @@ class Angle(ConstraintSpec):
     scaling_invariant: ClassVar[bool] = True
     symbol: ClassVar[str] = r"\theta"
     damping_gain: ClassVar[str] = "d_a"
+    damping_default: ClassVar[float] = 3.0
+    damping_doc: ClassVar[str] = "angle damping d^a_l of eq. (dca)/(cla) (paper: 3)"
     dims: ClassVar[tuple[int, ...]] = (2,)
     group_type: ClassVar[type] = AngleGroup
     error_kernel: ClassVar[Callable] = error

@@ -50,7 +50,8 @@ class ConstraintSpec(ABC):
         energy_weight: w with energy = w |e|² per constraint (the energy term of H).
         vector_error: the error is a d-vector (else a scalar).
         symbol: the constraint's symbol in figure labels (``d`` for d_1 …).
-        damping_gain: the ``baselines.Gains`` field of its formation damping (``"D_d"`` …).
+        damping_gain: the ``baselines.Gains`` field of its formation damping (``"D_d"`` …),
+            ``damping_default`` its default and ``damping_doc`` its description.
         dims: the dimensions d the type supports.
         error_kernel, force_kernel: the type's compiled error and passivity force term, the
             one home of both formulas (:mod:`formation_envs.constraints.compiled`).
@@ -67,6 +68,8 @@ class ConstraintSpec(ABC):
     vector_error: ClassVar[bool] = False
     symbol: ClassVar[str]
     damping_gain: ClassVar[str]
+    damping_default: ClassVar[float] = 1.0
+    damping_doc: ClassVar[str] = ""
     dims: ClassVar[tuple[int, ...]] = (2, 3)
     group_type: ClassVar[type[ConstraintGroup]]
     error_kernel: ClassVar[Callable]

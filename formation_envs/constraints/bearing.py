@@ -71,6 +71,10 @@ class Bearing(EdgeSpec):
     vector_error: ClassVar[bool] = True
     symbol: ClassVar[str] = "s"
     damping_gain: ClassVar[str] = "D_b"
+    damping_default: ClassVar[float] = 1.0
+    damping_doc: ClassVar[str] = (
+        "bearing damping D^b_j = D_b · I_d of eq. (dcb)/(clb) (paper: diag(1, 1))"
+    )
     group_type: ClassVar[type] = BearingGroup
     error_kernel: ClassVar[Callable] = error
     force_kernel: ClassVar[Callable] = force

@@ -61,6 +61,10 @@ class Displacement(EdgeSpec):
     vector_error: ClassVar[bool] = True
     symbol: ClassVar[str] = "z"
     damping_gain: ClassVar[str] = "D_f"
+    damping_default: ClassVar[float] = 1.0
+    damping_doc: ClassVar[str] = (
+        "displacement damping D^f_j = D_f · I_d of eq. (vc) (paper: diag(1, 1))"
+    )
     group_type: ClassVar[type] = DisplacementGroup
     error_kernel: ClassVar[Callable] = error
     force_kernel: ClassVar[Callable] = force

@@ -62,6 +62,8 @@ class Distance(EdgeSpec):
     energy_weight: ClassVar[float] = 0.25
     symbol: ClassVar[str] = "d"
     damping_gain: ClassVar[str] = "D_d"
+    damping_default: ClassVar[float] = 1.0
+    damping_doc: ClassVar[str] = "distance damping D^d_j of eq. (dcd)/(cld) (paper: 1)"
     head_sign: ClassVar[float] = 1.0  # |z|² is the same from both ends
     group_type: ClassVar[type] = DistanceGroup
     error_kernel: ClassVar[Callable] = error

@@ -144,6 +144,8 @@ class SignedArea(ConstraintSpec):
     length_power: ClassVar[int] = 2
     symbol: ClassVar[str] = "A"
     damping_gain: ClassVar[str] = "D_s"
+    damping_default: ClassVar[float] = 1.0
+    damping_doc: ClassVar[str] = "signed-area damping D^s (docs/theory.md §6; not in the paper)"
     dims: ClassVar[tuple[int, ...]] = (2,)
     group_type: ClassVar[type] = SignedAreaGroup
     error_kernel: ClassVar[Callable] = error
