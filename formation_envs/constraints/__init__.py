@@ -5,9 +5,11 @@ frozen dataclass) and its batched kernels (:mod:`formation_envs.constraints.base
 interface). The registration below fixes the canonical order of the types
 (``Formation.groups``, the observation one-hot); new types go at the end.
 
-To add a type: write ``formation_envs/constraints/<type>.py`` (a :class:`ConstraintSpec`, whose
-``damping_gain`` names its ``baselines.Gains`` field, and its :class:`ConstraintGroup` with
-its error, slot error and passivity force term) and register it below.
+To add a type: write ``formation_envs/constraints/<type>.py`` (a :class:`ConstraintSpec` with
+its compiled ``error_kernel`` and ``force_kernel`` (:mod:`~formation_envs.constraints.compiled`)
+and its ``baselines.Gains`` damping field, and its :class:`ConstraintGroup` with the numpy
+error and Jacobians) and register it below: the step, the conditions, the observations and
+the passivity law find it by its registry position.
 
 Example (a unit triangle: distances, and the counter-clockwise signed area ½)::
 
