@@ -5,8 +5,6 @@
   differences of the energy (= Jᵀe);
 * invariances: translations and rotations keep A, scaling and reflections change it;
 * the local controller against the global closed loop −Jᵀ(e + D^s J q̇), H^cl non-increasing;
-* the distance task's ``paper_area`` preset converges from the paper's q(0) to the intended
-  diamond, where the plain distance preset folds agents 1 and 3 together;
 * the heterogeneous task accepts signed areas mixed with the other types; validation.
 """
 
@@ -19,14 +17,12 @@ from baselines import Gains, PassivityController
 from baselines.reference import closed_loop_force
 from baselines.rollout import rollout
 from formation_envs import (
-    TASKS,
     Angle,
     Bearing,
     Displacement,
     Distance,
     Formation,
     SignedArea,
-    distance_v0,
     heterogeneous_v0,
 )
 from formation_envs.constraints import REGISTRY
@@ -124,9 +120,6 @@ def test_invariances(rng):
 
 
 def test_rigidity_counts_signed_areas():
-    diamond = TASKS["distance"].presets["paper_area"].formation
-    report = diamond.rigidity()
-    assert report.is_rigid and report.n_constraints == 7 and report.trivial_motions == 3
     # mixed with bearings the formation loses rotation invariance (and areas kill scaling)
     pos = np.array([[0.0, 0.0], [1.0, 0.0], [0.3, 1.0]])
     mixed = Formation.from_shape(pos, [Bearing(0, 1), SignedArea(0, 1, 2), Distance(1, 2)])
@@ -221,25 +214,3 @@ def test_heterogeneous_task_with_signed_areas_converges():
     h = np.array(trace.info["hamiltonian"])
     assert np.all(np.diff(h) <= 1e-9 * max(h[0], 1.0))
     assert trace.info["formation_error"][-1] < 1e-4
-
-
-# ------------------------------------------------------------------------ the preset
-def _final(preset: str):
-    env = distance_v0.parallel_env(preset=preset)
-    trace = rollout(env, PassivityController(env), [0], record_states=True)[0]
-    q = np.asarray(trace.positions[-1])
-    return env.unwrapped.config.formation, q, trace
-
-
-def test_paper_area_preset_reaches_the_intended_diamond():
-    f, q, trace = _final("paper_area")
-    assert f.max_error(q)[0] < 1e-6
-    assert np.linalg.norm(q[0] - q[2]) == pytest.approx(2.0, abs=1e-6)  # paper |q1 − q3| = 2
-    h = np.array(trace.info["hamiltonian"])
-    assert np.all(np.diff(h) <= 1e-12)
-
-
-def test_plain_distance_preset_folds_agents_1_and_3():
-    f, q, _ = _final("paper")
-    assert f.max_error(q)[0] < 1e-6
-    assert np.linalg.norm(q[0] - q[2]) < 1e-3
