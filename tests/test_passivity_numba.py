@@ -13,12 +13,14 @@ from test_passivity import same_numbers
 from baselines import Gains, PassivityController, formation_force, velocity_force
 from formation_envs import TASKS
 from formation_envs.config import make_config
+from formation_envs.constraints import REGISTRY
 from formation_envs.engine import Engine
 
 pytest.importorskip("numba", reason="the kernel needs numba")
 
 PRESETS = [(t, p) for t in sorted(TASKS) for p in sorted(TASKS[t].presets)]
-GAINS = Gains(D_f=1.3, D_d=0.7, D_b=1.1, d_a=2.5, D_s=0.9)  # a distinct D per type
+#: a distinct D per registered type
+GAINS = Gains(**{s.damping_gain: 0.7 + 0.3 * k for k, s in enumerate(REGISTRY.values())})
 
 
 numpy_force = passivity_reference.formation_force

@@ -5,20 +5,20 @@ frozen dataclass) and its batched kernels (:mod:`formation_envs.constraints.base
 interface). The registration below fixes the canonical order of the types
 (``Formation.groups``, the observation one-hot); new types go at the end.
 
-To add a type: write ``formation_envs/constraints/<type>.py`` (a :class:`ConstraintSpec`, whose
-``damping_gain`` names its ``baselines.Gains`` field, and its :class:`ConstraintGroup` with
-its error, slot error and passivity force term) and register it below.
+To add a type: write ``formation_envs/constraints/<type>.py`` (a :class:`ConstraintSpec` with
+its compiled ``error_kernel`` and ``force_kernel`` (:mod:`~formation_envs.constraints.compiled`)
+and its ``baselines.Gains`` damping field, and its :class:`ConstraintGroup` with the numpy
+error and Jacobians) and register it below: the step, the conditions, the observations and
+the passivity law find it by its registry position.
 
-Example (a unit triangle: distances, and the counter-clockwise signed area ½)::
+Example (a unit triangle of distances)::
 
     >>> import numpy as np
-    >>> from formation_envs import Distance, Formation, SignedArea
+    >>> from formation_envs import Distance, Formation
     >>> q = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
-    >>> f = Formation.from_shape(q, [Distance(0, 1), Distance(1, 2), SignedArea(0, 1, 2)])
+    >>> f = Formation.from_shape(q, [Distance(0, 1), Distance(1, 2), Distance(0, 2)])
     >>> [round(float(c.target), 3) for c in f.constraints]
-    [1.0, 1.414, 0.5]
-    >>> bool(f.max_error(q[None])[0] < 1e-12)
-    True
+    [1.0, 1.414, 1.0]
 """
 
 from __future__ import annotations
@@ -38,9 +38,8 @@ from formation_envs.constraints.bearing import Bearing
 from formation_envs.constraints.displacement import Displacement
 from formation_envs.constraints.distance import Distance
 from formation_envs.constraints.kernels import TINY, einsum, gather, row_sum, scatter_add
-from formation_envs.constraints.signed_area import SignedArea
 
-for _spec in (Displacement, Distance, Bearing, Angle, SignedArea):  # canonical order; append new
+for _spec in (Displacement, Distance, Bearing, Angle):  # canonical order; append new
     register(_spec)
 
 #: Any constraint spec (the base class of every registered type).
@@ -80,7 +79,6 @@ __all__ = [
     "EdgeGroup",
     "EdgeSpec",
     "Group",
-    "SignedArea",
     "Incidence",
     "constraint_type",
     "einsum",
