@@ -17,7 +17,7 @@ Example (the paper's distance example under its passivity controller)::
     True
 """
 
-from formation_envs.constraints import Angle, Bearing, Displacement, Distance
+from formation_envs.constraints import Angle, Bearing, Displacement, Distance, SignedArea
 from formation_envs.errors import ConfigError, FormationError, UnknownNameError
 from formation_envs.formation import Formation, RigidityReport
 from formation_envs.observation import ObservationLayout
@@ -43,5 +43,6 @@ __all__ = [
     "Formation",
     "ObservationLayout",
     "RigidityReport",
+    "SignedArea",
 ]
 __version__ = "0.1.0"

@@ -249,6 +249,7 @@ BAD_SEQUENCE_TARGETS = {
     "distance": ((0, 1), [1.0, 2.0], "finite and > 0"),
     "bearing": ((0, 1), [2.0, 0.0], "unit vector"),
     "angle": ((0, 1, 2), [1.0, 2.0], r"\(0, π\)"),
+    "signed_area": ((0, 1, 2), [1.0, 2.0], "finite number"),
 }
 
 

@@ -11,14 +11,16 @@ and its ``baselines.Gains`` damping field, and its :class:`ConstraintGroup` with
 error and Jacobians) and register it below: the step, the conditions, the observations and
 the passivity law find it by its registry position.
 
-Example (a unit triangle of distances)::
+Example (a unit triangle: distances, and the counter-clockwise signed area ½)::
 
     >>> import numpy as np
-    >>> from formation_envs import Distance, Formation
+    >>> from formation_envs import Distance, Formation, SignedArea
     >>> q = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
-    >>> f = Formation.from_shape(q, [Distance(0, 1), Distance(1, 2), Distance(0, 2)])
+    >>> f = Formation.from_shape(q, [Distance(0, 1), Distance(1, 2), SignedArea(0, 1, 2)])
     >>> [round(float(c.target), 3) for c in f.constraints]
-    [1.0, 1.414, 1.0]
+    [1.0, 1.414, 0.5]
+    >>> bool(f.max_error(q[None])[0] < 1e-12)
+    True
 """
 
 from __future__ import annotations
@@ -38,8 +40,9 @@ from formation_envs.constraints.bearing import Bearing
 from formation_envs.constraints.displacement import Displacement
 from formation_envs.constraints.distance import Distance
 from formation_envs.constraints.kernels import TINY, einsum, gather, row_sum, scatter_add
+from formation_envs.constraints.signed_area import SignedArea
 
-for _spec in (Displacement, Distance, Bearing, Angle):  # canonical order; append new
+for _spec in (Displacement, Distance, Bearing, Angle, SignedArea):  # canonical order; append new
     register(_spec)
 
 #: Any constraint spec (the base class of every registered type).
@@ -79,6 +82,7 @@ __all__ = [
     "EdgeGroup",
     "EdgeSpec",
     "Group",
+    "SignedArea",
     "Incidence",
     "constraint_type",
     "einsum",
