@@ -8,6 +8,9 @@ Description
 
     Presets: ``preset="paper"``: example 2 on graph B3 with sides √2 and diagonal 2 (the printed
     √2/2 cannot be realised: theory §4); from the paper's q(0) it folds agents 1 and 3 together.
+    ``preset="paper_area"``: the same plus the signed areas of triangles (1,2,4) and (2,3,4)
+    (``SignedArea``, docs/theory.md §6), which rule out the fold: it reaches the intended
+    diamond. The task takes distance and signed-area constraints.
 
 Action Space / Observation Space / Rewards / Starting State / Episode End / Arguments
 -----------------------------------------------------------------------------------

@@ -10,7 +10,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from formation_envs.constraints import KINDS, Angle, Bearing, Displacement, Distance
+from formation_envs.constraints import KINDS, Angle, Bearing, Displacement, Distance, SignedArea
 from formation_envs.errors import unknown_name
 from formation_envs.formation import Formation
 from formation_envs.shapes import lattice_formation
@@ -117,6 +117,19 @@ def _distance_b3() -> Formation:
 _DIAMOND = ((0.0, 0.0), (-1.0, 1.0), (0.0, 2.0), (1.0, 1.0))
 
 
+def _distance_b3_area() -> Formation:
+    """Example 2 plus the signed areas of triangles (1,2,4) and (2,3,4) (docs/theory.md §6),
+    targets from the intended diamond: they rule out the fold of agents 1 and 3."""
+    areas = [SignedArea(0, 1, 3), SignedArea(1, 2, 3)]
+    diamond = np.array(_DIAMOND)
+    return Formation(
+        4,
+        2,
+        [*_distance_b3().constraints, *(a.with_target_from(diamond) for a in areas)],
+        reference_positions=diamond,
+    )
+
+
 def _bearing_b3() -> Formation:
     targets = ((-_S, _S), (_S, _S), (_S, -_S), (-_S, -_S), (-1.0, 0.0))
     return Formation(4, 2, [Bearing(t, h, s) for (t, h), s in zip(_B3, targets, strict=True)])
@@ -204,10 +217,18 @@ def _build_tasks() -> dict[str, Task]:
         ),
         "distance": Task(
             "distance",
-            frozenset({"distance"}),
+            frozenset({"distance", "signed_area"}),
             lattice_kind="distance",
             presets={
                 "paper": _example("paper", _distance_b3(), _DIAMOND_START, one, 20.0, "Example 2"),
+                "paper_area": _example(
+                    "paper_area",
+                    _distance_b3_area(),
+                    _DIAMOND_START,
+                    one,
+                    20.0,
+                    "Example 2 plus two signed areas: no fold",
+                ),
             },
         ),
         "bearing": Task(

@@ -29,7 +29,7 @@ from formation_envs.env import FormationParallelEnv
 #: (task, preset) drawn, in the README's order.
 EPISODES: tuple[tuple[str, str], ...] = (
     ("displacement", "paper"),
-    ("distance", "paper"),
+    ("distance", "paper_area"),
     ("bearing", "paper"),
     ("angle", "paper"),
     ("heterogeneous", "paper"),
