@@ -7,8 +7,8 @@ are pure, batched functions; the equations are in the :mod:`formation_envs.condi
 docstring and docs/conditions.md. The observations, the actuators, the per-step gust and
 delay updates and the condition infos (the failed agents, the active constraints and the
 failure-aware values in one call, from the constraint errors of the simulator's fused pass)
-come from :mod:`formation_envs.perturbations_numba`; the numpy code here is the tests'
-reference (``tests/oracle.py`` sets ``backend="numpy"``) and observes a type the kernel lacks.
+come from :mod:`formation_envs.perturbations_numba`; ``tests/oracle.py`` holds the numpy
+reference the tests compare them with.
 """
 
 from __future__ import annotations
@@ -21,8 +21,6 @@ import numpy as np
 
 from formation_envs.conditions import FAILURE_WINDOW, Conditions
 from formation_envs.constraints import members
-from formation_envs.constraints.dispatch import slot_errors
-from formation_envs.dynamics import closed_loop_hamiltonian
 from formation_envs.formation import Formation
 from formation_envs.observation import ObservationBuilder
 from formation_envs.seeding import stream_key, stream_normals
@@ -33,10 +31,7 @@ if TYPE_CHECKING:  # config imports conditions; keep the runtime free of import 
 
 Array = np.ndarray
 _TINY = 1e-12
-# the ufunc reductions behind np.sum / np.max / np.min, without their Python-level dispatch
-# (the same reductions, so the same bits; a step runs several on (B,) and (B, C) arrays)
-_sum, _max, _min = np.add.reduce, np.maximum.reduce, np.minimum.reduce
-_or, _and = np.logical_or.reduce, np.logical_and.reduce  # x.any(axis) / x.all(axis)
+_or = np.logical_or.reduce  # x.any(axis), without its Python-level dispatch
 
 _NUMBA = None  # formation_envs.perturbations_numba, imported on first use
 
@@ -100,13 +95,8 @@ class Perturbations:
     increments and observation noise of step t. Options that are off draw nothing.
     """
 
-    def __init__(
-        self, config: EnvConfig, builder: ObservationBuilder, num_envs: int, backend: str = "numba"
-    ) -> None:
+    def __init__(self, config: EnvConfig, builder: ObservationBuilder, num_envs: int) -> None:
         self.cond: Conditions = config.conditions
-        #: ``"numba"``: the compiled kernels of :mod:`formation_envs.perturbations_numba`;
-        #: ``"numpy"``: the numpy reference the tests compare them with (within round-off)
-        self.backend = backend
         self.config = config
         self.builder = builder
         f = config.formation
@@ -138,8 +128,6 @@ class Perturbations:
         self._draws = np.empty((b, self._gust_size + self._noise_size))
         self._keys = np.zeros(b, dtype=np.uint64)  # each copy's stream key for the episode
         self._count = np.zeros(b, dtype=np.int64)  # each copy's step in its stream
-        # pair noise with a zero row P ("no member", the r2 of an edge), filled per step
-        self._pair_noise = np.zeros((b, 2, p + 1, d))
         # delay: ring buffer of the last k + 1 states, shared head index
         k = cond.delay_steps
         self._q_hist = np.zeros((k + 1, b, n, d))
@@ -161,14 +149,8 @@ class Perturbations:
         for ci, c in enumerate(f.constraints):
             for a, bb in c.legs:
                 self._pair_member[lookup[tuple(sorted((a, bb)))], ci] = True
-        self._pair_member_t = self._pair_member.T.astype(np.int64)
         self._sensing = (pairs[:, 0], pairs[:, 1])
         self._all_pairs = np.triu_indices(n, 1) if n <= 256 else self._sensing
-        self._obs_plan(builder)
-
-    def _obs_plan(self, builder: ObservationBuilder) -> None:
-        """Tables of :meth:`observe` (once)."""
-        self._slot_rows: dict[int, Array] = {}  # batch size -> (B, R, slot) with static fields
         self._kernel_plan: tuple[Array, ...] | None = None  # the numba observe's tables
         self._no_active = np.ones((1, len(self.config.formation.constraints)), dtype=bool)
         self._no_failed = np.zeros((1, self.n), dtype=bool)
@@ -228,48 +210,29 @@ class Perturbations:
 
     def actuate(self, force: Array, steps: Array) -> tuple[Array, Array]:
         """Applied force ũ (B, N, d) from the commanded one, and which agents saturated."""
-        cond = self.cond
-        if self.backend == "numba" and self._saturates:
+        if self._saturates:
             fails = self._fails
             failed = self.failed(steps) if fails else self._no_failed
             return _numba_kernels().actuate(
-                force, cond.force_limit, cond.force_limit_kind == "norm", fails, failed
+                force, self.cond.force_limit, self.cond.force_limit_kind == "norm", fails, failed
             )
-        if cond.saturates:
-            applied, sat = saturate(force, cond.force_limit, cond.force_limit_kind)
-        else:
-            applied, sat = force, np.zeros(force.shape[:2], dtype=bool)
-        if cond.fails:
+        if self._fails:
             failed = self.failed(steps)
-            applied = np.where(failed[..., None], 0.0, applied)
-            sat = sat & ~failed
-        return applied, sat
+            return np.where(failed[..., None], 0.0, force), np.zeros(force.shape[:2], bool)
+        return force, np.zeros(force.shape[:2], dtype=bool)
 
     def advance(self, sim: FormationSim) -> None:
         """After a plant step: gust OU update, delay buffer push, fresh observation noise."""
-        cond = self.cond
         draws = self._draws
         if draws.shape[1]:
             self._count += 1
             stream_normals(self._keys, self._count, draws)
             self._noise = draws[:, self._gust_size :]
-        if self.backend == "numba":
-            self._advance_numba(sim, draws)
-            return
-        if self._gust_size:
-            a, b = self.ou
-            g = draws[:, : self._gust_size].reshape(self.gust.shape)
-            self.gust = a * self.gust + b * g
-        if cond.disturbed:
-            self.disturbance = self.wind + self.gust
-        if cond.delayed:
-            self._head = (self._head + 1) % (cond.delay_steps + 1)
-            self._q_hist[self._head] = sim.q
-            self._v_hist[self._head] = sim.qdot
+        self._step_fields(sim, draws)
 
-    def _advance_numba(self, sim: FormationSim, draws: Array) -> None:
-        """:meth:`advance`'s gust update, disturbance and delay push in one compiled call (the
-        same numbers; new gust and disturbance arrays, as the numpy path makes)."""
+    def _step_fields(self, sim: FormationSim, draws: Array) -> None:
+        """:meth:`advance`'s gust update, disturbance and delay push in one compiled call (new
+        gust and disturbance arrays)."""
         gusty, disturbed, delayed = self._gust_size > 0, self._disturbed, self._delayed
         gust = np.empty_like(self.gust) if gusty else self._no_field
         dist = np.empty_like(self.disturbance) if disturbed else self._no_field
@@ -295,13 +258,7 @@ class Perturbations:
 
     def observe(self, sim: FormationSim, steps: Array, dtype: type = np.float64) -> Array:
         """Observations (B, N, size) with delay, noise and failure masks applied, in ``dtype``
-        (computed in float64 by :mod:`formation_envs.perturbations_numba`; a type it lacks by
-        numpy)."""
-        if self.backend == "numba":
-            return self._observe_numba(sim, steps, dtype)
-        return self._observe_numpy(sim, steps).astype(dtype, copy=False)
-
-    def _observe_numba(self, sim: FormationSim, steps: Array, dtype: type) -> Array:
+        (computed in float64 by :mod:`formation_envs.perturbations_numba`)."""
         kernel = _numba_kernels()
         cond = self.cond
         if self._kernel_plan is None:
@@ -318,46 +275,6 @@ class Perturbations:
             active, masked, failed if masked else self._no_failed, self._removed, out,
         )  # fmt: skip
         return out
-
-    def _observe_numpy(self, sim: FormationSim, steps: Array) -> Array:
-        cond, lay, inc = self.cond, self.builder.layout, self.builder.inc
-        qm, vm = self.measured_state(sim)
-        r1, w1, r2, w2 = self.builder.relative(qm, vm)
-        bsz, d, p = sim.q.shape[0], self.d, self.n_pairs
-        if cond.noisy:
-            pn = self._pair_noise
-            if pn.shape[0] != bsz:
-                pn = np.zeros((bsz, 2, p + 1, d))
-            pn[:, :, :p] = self._noise[:, : 2 * p * d].reshape(bsz, 2, p, d)
-            pn = cond.obs_noise_std * pn  # row P stays 0: no measurement (r2 of an edge)
-            n1, n2 = pn.take(self._pair1, axis=2), pn.take(self._pair2, axis=2)
-            r1, w1 = r1 + n1[:, 0], w1 + n1[:, 1]
-            r2, w2 = r2 + n2[:, 0], w2 + n2[:, 1]
-        # what builder.build(..., relative=) gives, from the tables of _obs_plan
-        rows = self._slot_rows.get(bsz)
-        if rows is None:
-            static = self.builder._static
-            rows = self._slot_rows[bsz] = np.broadcast_to(static, (bsz, *static.shape)).copy()
-        off = lay.slot_offsets
-        rows[..., off["error"]] = slot_errors(inc.kind, inc.is_vertex, inc.target, r1, r2)
-        rows[..., off["r1"]] = r1
-        rows[..., off["w1"]] = w1
-        rows[..., off["r2"]] = r2
-        rows[..., off["w2"]] = w2
-        failed = self.failed(steps) if cond.fails else None
-        masked = failed is not None and bool(_or(failed, axis=None))
-        if masked:  # constraints of a failed agent drop out of its members' slots
-            rows = rows * self.active(failed)[:, inc.constraint, None]
-        obs = np.zeros((bsz, self.n, lay.size))
-        slots = obs[..., lay.slots].reshape(bsz, self.n, lay.max_degree, lay.slot_size)  # a view
-        slots[:, inc.agent, inc.slot] = rows
-        obs[..., lay.velocity_error] = sim.qdot - sim.target_velocity[:, None, :]
-        if cond.noisy:
-            own = self._noise[:, 2 * p * d :].reshape(bsz, self.n, d)
-            obs[..., lay.velocity_error] += cond.obs_noise_std * own
-        if masked and cond.failure.mode == "removed":
-            obs[failed] = 0.0
-        return obs
 
     # ---------------------------------------------------------------- failure-aware metrics
     def _any_failed(self, failed: Array) -> bool:
@@ -381,52 +298,10 @@ class Perturbations:
     def update_infos(
         self, infos: dict[str, Array], sim: FormationSim, steps: Array, sat: Array
     ) -> None:
-        """Replace the info quantities by their failure-aware values; add the condition keys."""
-        if self.backend == "numba" and (self._fails or self._saturates):
+        """Replace the info quantities by their failure-aware values; add the condition keys
+        (one call of the compiled kernel)."""
+        if self._fails or self._saturates:
             self._update_infos_numba(infos, sim, steps, sat)
-            return
-        cond = self.cond
-        if cond.saturates:
-            # sat.mean(axis=1): the float64 count over N (how np.mean averages booleans)
-            infos["saturation"] = _sum(sat, axis=1, dtype=np.float64) / sat.shape[1]
-        if not cond.fails:
-            return
-        failed = self.failed(steps)
-        any_failed = _or(failed, axis=1)
-        infos["failed_agent"] = np.where(any_failed, self.fail_agent, -1).astype(float)
-        if not _or(any_failed):
-            return
-        active = self.active(failed)
-        err = sim.constraint_errors()
-        if self.backend == "numba":
-            self._failure_infos_numba(infos, sim, failed, any_failed, active, err)
-            return
-        alive = ~failed
-        xi = sim.qdot - sim.target_velocity[:, None, :]
-        xi2 = np.einsum("bni,bni->bn", xi, xi) * alive
-        energy = _sum(active * self.energy_w * err**2, axis=1)
-        ham = closed_loop_hamiltonian(sim.masses, xi2, energy)
-        ferr = _max(np.where(active, err, 0.0), axis=1)
-        verr = np.sqrt(_max(xi2, axis=1))
-        pair_active = (active.astype(np.int64) @ self._pair_member_t) > 0
-        cdist = _min(np.where(pair_active, self._pair_dist(sim.q, self._sensing), np.inf), axis=1)
-        if cond.failure.mode == "removed":
-            i, j = self._all_pairs
-            both = alive[:, i] & alive[:, j]
-            mdist = _min(np.where(both, self._pair_dist(sim.q, self._all_pairs), np.inf), axis=1)
-        else:
-            mdist = infos["min_distance"]
-        every = bool(_and(any_failed))
-        for key, val in (
-            ("hamiltonian", ham),
-            ("formation_error", ferr),
-            ("velocity_error", verr),
-            ("min_distance", mdist),
-            ("min_constraint_distance", cdist),
-        ):
-            old = infos[key]
-            # np.where(any_failed, val, old) is val itself when every copy has a failure
-            infos[key] = val if every and val.dtype == old.dtype else np.where(any_failed, val, old)
 
     def _update_infos_numba(
         self, infos: dict[str, Array], sim: FormationSim, steps: Array, sat: Array
@@ -470,9 +345,3 @@ class Perturbations:
             infos["velocity_error"], infos["min_constraint_distance"] = out[2], out[4]
             if removed:  # the smallest distance changes only when failed agents are removed
                 infos["min_distance"] = out[3]
-
-    @staticmethod
-    def _pair_dist(q: Array, pairs: tuple[Array, Array]) -> Array:
-        i, j = pairs
-        diff = q.take(j, axis=1) - q.take(i, axis=1)  # = q[:, j] − q[:, i]
-        return np.sqrt(np.einsum("bpi,bpi->bp", diff, diff))

@@ -6,9 +6,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from formation_envs.constraints.dispatch import slot_errors
 from formation_envs.core import FormationSim, _Measured
 from formation_envs.dynamics import ZOHCoefficients, closed_loop_hamiltonian, zoh_apply
 from formation_envs.engine import Engine
+from formation_envs.perturbations import Perturbations, saturate
 
 #: Relative tolerance between the compiled pass and this reference (round-off only).
 RTOL = 1e-12
@@ -89,13 +91,121 @@ class NumpySim(FormationSim):
         return self.obs_builder.build(q, qdot, v, dtype=dtype)
 
 
+class NumpyPerturbations(Perturbations):
+    """:class:`Perturbations` whose actuators, gust and delay update, observations and
+    failure-aware infos are numpy (the same counter-based draws as the compiled runtime)."""
+
+    def actuate(self, force: np.ndarray, steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        cond = self.cond
+        if cond.saturates:
+            applied, sat = saturate(force, cond.force_limit, cond.force_limit_kind)
+        else:
+            applied, sat = force, np.zeros(force.shape[:2], dtype=bool)
+        if cond.fails:
+            failed = self.failed(steps)
+            applied = np.where(failed[..., None], 0.0, applied)
+            sat = sat & ~failed
+        return applied, sat
+
+    def _step_fields(self, sim: FormationSim, draws: np.ndarray) -> None:
+        cond = self.cond
+        if self._gust_size:
+            a, b = self.ou
+            g = draws[:, : self._gust_size].reshape(self.gust.shape)
+            self.gust = a * self.gust + b * g
+        if cond.disturbed:
+            self.disturbance = self.wind + self.gust
+        if cond.delayed:
+            self._head = (self._head + 1) % (cond.delay_steps + 1)
+            self._q_hist[self._head] = sim.q
+            self._v_hist[self._head] = sim.qdot
+
+    def observe(self, sim: FormationSim, steps: np.ndarray, dtype=np.float64) -> np.ndarray:
+        cond, lay, inc = self.cond, self.builder.layout, self.builder.inc
+        qm, vm = self.measured_state(sim)
+        r1, w1, r2, w2 = self.builder.relative(qm, vm)
+        bsz, d, p = sim.q.shape[0], self.d, self.n_pairs
+        if cond.noisy:
+            pn = np.zeros((bsz, 2, p + 1, d))  # row P stays 0: no measurement (r2 of an edge)
+            pn[:, :, :p] = self._noise[:, : 2 * p * d].reshape(bsz, 2, p, d)
+            pn = cond.obs_noise_std * pn
+            n1, n2 = pn.take(self._pair1, axis=2), pn.take(self._pair2, axis=2)
+            r1, w1 = r1 + n1[:, 0], w1 + n1[:, 1]
+            r2, w2 = r2 + n2[:, 0], w2 + n2[:, 1]
+        static = self.builder._static
+        rows = np.broadcast_to(static, (bsz, *static.shape)).copy()
+        off = lay.slot_offsets
+        rows[..., off["error"]] = slot_errors(inc.kind, inc.is_vertex, inc.target, r1, r2)
+        rows[..., off["r1"]] = r1
+        rows[..., off["w1"]] = w1
+        rows[..., off["r2"]] = r2
+        rows[..., off["w2"]] = w2
+        failed = self.failed(steps) if cond.fails else None
+        masked = failed is not None and bool(failed.any())
+        if masked:  # constraints of a failed agent drop out of its members' slots
+            rows = rows * self.active(failed)[:, inc.constraint, None]
+        obs = np.zeros((bsz, self.n, lay.size))
+        slots = obs[..., lay.slots].reshape(bsz, self.n, lay.max_degree, lay.slot_size)
+        slots[:, inc.agent, inc.slot] = rows
+        obs[..., lay.velocity_error] = sim.qdot - sim.target_velocity[:, None, :]
+        if cond.noisy:
+            own = self._noise[:, 2 * p * d :].reshape(bsz, self.n, d)
+            obs[..., lay.velocity_error] += cond.obs_noise_std * own
+        if masked and cond.failure.mode == "removed":
+            obs[failed] = 0.0
+        return obs.astype(dtype, copy=False)
+
+    def update_infos(self, infos, sim: FormationSim, steps: np.ndarray, sat: np.ndarray) -> None:
+        cond = self.cond
+        if cond.saturates:
+            infos["saturation"] = np.mean(sat, axis=1)
+        if not cond.fails:
+            return
+        failed = self.failed(steps)
+        any_failed = failed.any(axis=1)
+        infos["failed_agent"] = np.where(any_failed, self.fail_agent, -1).astype(float)
+        if not any_failed.any():
+            return
+        active = self.active(failed)
+        err = sim.constraint_errors()
+        alive = ~failed
+        xi = sim.qdot - sim.target_velocity[:, None, :]
+        xi2 = np.einsum("bni,bni->bn", xi, xi) * alive
+        energy = np.sum(active * self.energy_w * err**2, axis=1)
+        ham = closed_loop_hamiltonian(sim.masses, xi2, energy)
+        ferr = np.max(np.where(active, err, 0.0), axis=1)
+        verr = np.sqrt(np.max(xi2, axis=1))
+        pair_active = (active.astype(np.int64) @ self._pair_member.T.astype(np.int64)) > 0
+        cdist = np.min(np.where(pair_active, _pair_dist(sim.q, self._sensing), np.inf), axis=1)
+        if cond.failure.mode == "removed":
+            i, j = self._all_pairs
+            both = alive[:, i] & alive[:, j]
+            mdist = np.min(np.where(both, _pair_dist(sim.q, self._all_pairs), np.inf), axis=1)
+        else:
+            mdist = infos["min_distance"]
+        for key, val in (
+            ("hamiltonian", ham),
+            ("formation_error", ferr),
+            ("velocity_error", verr),
+            ("min_distance", mdist),
+            ("min_constraint_distance", cdist),
+        ):
+            infos[key] = np.where(any_failed, val, infos[key])
+
+
+def _pair_dist(q: np.ndarray, pairs: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    i, j = pairs
+    diff = q[:, j] - q[:, i]
+    return np.sqrt(np.einsum("bpi,bpi->bp", diff, diff))
+
+
 def reference_engine(config, num_envs: int, **kwargs) -> Engine:
-    """An :class:`Engine` that runs the numpy reference everywhere: :class:`NumpySim` and the
-    conditions' numpy path (the same counter-based draws)."""
+    """An :class:`Engine` that runs the numpy reference everywhere: :class:`NumpySim` and
+    :class:`NumpyPerturbations` (the same counter-based draws)."""
     eng = Engine(config, num_envs, **kwargs)
     eng.sim.__class__ = NumpySim
     if eng.perturb is not None:
-        eng.perturb.backend = "numpy"
+        eng.perturb.__class__ = NumpyPerturbations
     return eng
 
 
