@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from formation_envs.config import EnvConfig
+from formation_envs.engine import Engine, StepResult, step_rewards
 from formation_envs.errors import ConfigError
 from formation_envs.formation import Formation
 from formation_envs.perturbations import constraint_energy_weights, membership
@@ -83,3 +85,28 @@ def agent_rewards(team: Array, step_reward: Array, terms: Array, beta: float) ->
     frac = terms / np.where(ok, total, 1.0)[:, None]
     spread = np.where(ok[:, None], n * frac - 1.0, 0.0)  # averages to 0 over the agents
     return team[:, None] + beta * np.where(ok, step_reward, 0.0)[:, None] * spread
+
+
+class LocalRewards:
+    """Each agent's reward r_{k,i} (B, N) of an :class:`~formation_envs.engine.Engine`'s step
+    with local weight β (module docstring); β = 0 repeats the team reward."""
+
+    def __init__(self, config: EnvConfig, beta: float) -> None:
+        self.config = config
+        self.beta = check_local_weight(beta)
+        self.shares = CostShares(config.formation, config.effort_weight) if self.beta else None
+
+    def __call__(self, engine: Engine, res: StepResult) -> Array:
+        """r_{k,i} of the step ``res`` (an ``Engine.step`` result), from the state before any
+        reset of the finished copies."""
+        n = self.config.n_agents
+        if self.shares is None:
+            return np.repeat(res.rewards[:, None], n, axis=1)
+        sim = engine.sim
+        with np.errstate(invalid="ignore", over="ignore"):  # a frozen, broken copy: team reward
+            step_reward = step_rewards(self.config, res.costs)
+            terms = self.shares.terms(
+                sim.q, sim.qdot, sim.masses, sim.target_velocity, engine.applied_force,
+                sim.constraint_errors(),
+            )  # fmt: skip
+            return agent_rewards(res.rewards, step_reward, terms, self.beta)

@@ -27,6 +27,7 @@ except ImportError as err:  # pragma: no cover - exercised only without the extr
     ) from err
 
 from formation_envs.config import EnvConfig, make_config
+from formation_envs.cost_shares import LocalRewards
 from formation_envs.engine import Engine, StepResult
 from formation_envs.observation import ObservationLayout
 from formation_envs.seeding import check_seed, copy_seed
@@ -50,7 +51,9 @@ class TorchRLFormationEnv(EnvBase):
       action outside the bounds, NaN or inf raises ``ValueError``; nothing is clipped).
     * ``("agents", "reward")`` ``(B, N, 1)`` float32: the copy's shared reward
       r = −dt · (H^cl + effort_weight · Σ_i |u_i|²), repeated for each agent; with
-      ``reward="log"`` the bounded training reward of docs/theory.md §12 (ending on divergence).
+      ``reward="log"`` the bounded training reward of docs/theory.md §12 (ending on divergence);
+      with ``local_reward=β`` > 0 each agent's reward mixes in its own share of the cost
+      (:mod:`formation_envs.cost_shares`, as ``SharedPolicyVecEnv(local_reward=β)``).
     * ``"done"``, ``"terminated"``, ``"truncated"`` ``(B, 1)`` bool, and the same under
       ``"agents"`` ``(B, N, 1)``: all agents of a copy end together. Terminated: constraint
       partners closer than ``collision_radius`` or a non-finite state; truncated: ``max_steps``.
@@ -80,6 +83,7 @@ class TorchRLFormationEnv(EnvBase):
         num_envs: number of copies B.
         device: where the tensordicts live (the physics runs in numpy on the CPU).
         seed: if given, ``set_seed(seed)`` at construction.
+        local_reward: β ∈ [0, 1], the weight of each agent's own cost share in its reward.
         **env_kwargs: the task's keyword arguments (as for ``<task>_v0.parallel_env``).
     """
 
@@ -89,6 +93,7 @@ class TorchRLFormationEnv(EnvBase):
         num_envs: int,
         device: str | torch.device = "cpu",
         seed: int | None = None,
+        local_reward: float = 0.0,
         **env_kwargs: Any,
     ) -> None:
         if env_kwargs.get("render_mode") is not None:
@@ -101,6 +106,7 @@ class TorchRLFormationEnv(EnvBase):
         self.task = task
         self.config: EnvConfig = make_config(task, **env_kwargs)
         self.engine = Engine(self.config, b)
+        self._rewards = LocalRewards(self.config, local_reward)
         self.layout: ObservationLayout = self.engine.layout
         self.n_agents = self.config.n_agents
         self.agent_names = [f"agent_{i}" for i in range(self.n_agents)]
@@ -230,8 +236,9 @@ class TorchRLFormationEnv(EnvBase):
         force = action.detach().to("cpu").numpy()
         res: StepResult = self.engine.step(force)
         return self._tensordict(
-            res.observations, res.rewards, res.terminated, res.truncated, res.infos
-        )
+            res.observations, self._rewards(self.engine, res), res.terminated, res.truncated,
+            res.infos,
+        )  # fmt: skip
 
     # ------------------------------------------------------------------ helpers
     def _reset_mask(self, tensordict: TensorDictBase | None) -> Array | None:
@@ -274,7 +281,7 @@ class TorchRLFormationEnv(EnvBase):
             "truncated": agent_ends[2],
         }
         if rewards is not None:
-            r = np.broadcast_to(rewards.astype(np.float32)[:, None, None], (b, n, 1))
+            r = rewards.astype(np.float32).reshape(b, n, 1)
             group["reward"] = tensor(r)
         cond = cfg.conditions
         if cond.fails:

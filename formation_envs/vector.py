@@ -46,14 +46,13 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from formation_envs.config import EnvConfig, make_config
-from formation_envs.cost_shares import CostShares, agent_rewards, check_local_weight
+from formation_envs.cost_shares import LocalRewards, check_local_weight
 from formation_envs.engine import (
     RESET_OPTIONS,
     Engine,
     as_action_array,
     check_reset_options,
     render_fps,
-    step_rewards,
 )
 from formation_envs.errors import (
     ActionError,
@@ -263,9 +262,7 @@ class _SharedPolicyVecEnv(_BatchedTask):
         self._episode_return = np.zeros(self.num_copies)
         self._episode_length = np.zeros(self.num_copies, dtype=np.int64)
         self._t_start = time.time()
-        self._shares = (
-            CostShares(cfg.formation, cfg.effort_weight) if self.local_reward > 0 else None
-        )
+        self._rewards = LocalRewards(cfg, self.local_reward)
         if seed is not None:
             self.seed(seed)
 
@@ -360,16 +357,7 @@ class _SharedPolicyVecEnv(_BatchedTask):
     def _agent_rewards(self, res) -> Array:
         """Sub-env rewards (B · N,): the copy's team reward, or with ``local_reward`` β > 0
         each agent's share (:mod:`formation_envs.cost_shares`)."""
-        if self._shares is None:
-            return np.repeat(res.rewards, self.n_agents)
-        eng, sim = self.engine, self.engine.sim
-        with np.errstate(invalid="ignore", over="ignore"):  # a frozen, broken copy: team reward
-            step_reward = step_rewards(self.config, res.costs)
-            terms = self._shares.terms(
-                sim.q, sim.qdot, sim.masses, sim.target_velocity, eng.applied_force,
-                sim.constraint_errors(),
-            )  # fmt: skip
-            return agent_rewards(res.rewards, step_reward, terms, self.local_reward).reshape(-1)
+        return self._rewards(self.engine, res).reshape(-1)
 
     def _info_dicts(self, info: dict[str, Array]) -> list[dict[str, Any]]:
         """Per sub-environment info dicts: copy c's engine infos for each of its agents."""

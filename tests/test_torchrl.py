@@ -340,6 +340,7 @@ def test_seed_then_reset_is_reproducible():
         ({"num_envs": 2, "render_mode": "human"}, "takes no render_mode"),
         ({"num_envs": 2, "seed": -1}, "seed must be an integer in \\[0, 2\\*\\*32\\)"),
         ({"num_envs": 2, "dt": 0.0}, "dt must be a finite number"),
+        ({"num_envs": 2, "local_reward": 1.5}, "local_reward must be a number in \\[0, 1\\]"),
     ],
 )
 def test_bad_arguments_raise_naming_the_argument(kwargs, match):
@@ -397,3 +398,33 @@ def test_n_agents_formation_passes_check_env_specs():
     assert env.n_agents == 6 and env.full_action_spec[GROUP, "action"].shape == (2, 6, 3)
     assert env.group_map == {GROUP: [f"agent_{i}" for i in range(6)]}
     check_env_specs(env, seed=0)
+
+
+def test_local_reward_is_the_parameter_sharing_envs_per_agent_reward():
+    """local_reward=β gives each agent the reward SharedPolicyVecEnv(local_reward=β) gives it
+    (the same seeds and actions), averaging over the agents to the team reward."""
+    pytest.importorskip("stable_baselines3")
+    from formation_envs.sb3 import SharedPolicyVecEnv
+
+    kw = {"conditions": "hard", "normalize_actions": True, "max_steps": 30}
+    env = TorchRLFormationEnv("heterogeneous", 3, seed=7, local_reward=0.5, **kw)
+    team = TorchRLFormationEnv("heterogeneous", 3, seed=7, **kw)
+    shared = SharedPolicyVecEnv("heterogeneous", 3, local_reward=0.5, **kw)
+    shared.seed(7)
+    shared.reset()
+    env.reset(), team.reset()
+    rng = np.random.default_rng(0)
+    n = env.n_agents
+    for _ in range(12):
+        a = rng.uniform(-1.0, 1.0, (3, n, 2)).astype(np.float32)
+        td = env.rand_action()
+        td[GROUP, "action"] = torch.from_numpy(a)
+        r = env.step(td)["next", GROUP, "reward"][..., 0].numpy()
+        td_team = team.rand_action()
+        td_team[GROUP, "action"] = torch.from_numpy(a)
+        r_team = team.step(td_team)["next", GROUP, "reward"][..., 0].numpy()
+        shared.step_async(a.reshape(3 * n, 2))
+        _, r_shared, _, _ = shared.step_wait()
+        np.testing.assert_array_equal(r, r_shared.reshape(3, n).astype(np.float32))
+        np.testing.assert_allclose(r.mean(axis=1), r_team[:, 0], rtol=1e-5, atol=1e-7)
+        assert np.ptp(r, axis=1).max() > 0  # the agents' rewards differ

@@ -1,5 +1,6 @@
-# BenchMARL task formation_envs/distance: the keyword arguments of distance_v0.parallel_env
-# (null: the default). Override on the command line, e.g. task.n_agents=8 task.conditions=hard
+# BenchMARL task formation_envs/distance: the keyword arguments of TorchRLFormationEnv
+# (distance_v0.parallel_env's and local_reward; null: the default). Override on the
+# command line, e.g. task.n_agents=8 task.conditions=hard
 preset: null
 n_agents: null
 dim: null
@@ -10,3 +11,5 @@ normalize_actions: true
 reward: log
 reward_scale: null
 divergence_cost: null
+# β: each agent's reward mixes in its own share of the cost (0: the team reward)
+local_reward: 0.0
