@@ -15,7 +15,8 @@ Learners, each trained on the pure force (no baseline) with the bounded training
 * ``sb3-ppo``: ``train.py --mode pure --algo ppo --reward log`` (stable-baselines3 PPO with
   parameter sharing, ``SharedPolicyVecEnv``, train.py's defaults otherwise), trained into
   ``--runs/sb3-ppo/<run name>`` (a killed run resumes, a finished one is reused);
-* ``mappo``: BenchMARL's MAPPO on the shipped task config (``formation_envs/conf/task``),
+* ``mappo``: BenchMARL's MAPPO on the shipped task config (``formation_envs/conf/task``), with
+  the settings of ``scripts/learnability_mappo.py`` (``SETTINGS``: those of the SB3 runs),
   run by ``--benchmarl-python`` (an interpreter with the ``benchmarl`` extra; BenchMARL pins
   an older torchrl, so it usually lives in a venv of its own) through
   ``scripts/learnability_mappo.py`` into ``--runs/mappo/…``.
@@ -285,7 +286,8 @@ def page(args, groups: dict[tuple[str, str], list[dict[str, str]]]) -> str:
         f"{args.timesteps:,} agent-steps per run, seeds {', '.join(map(str, args.seeds))}. "
         "`sb3-ppo`: `train.py --mode pure --algo ppo --reward log` (stable-baselines3 PPO, "
         "parameter sharing over 32 formation copies, train.py's defaults). `mappo`: "
-        "BenchMARL MAPPO on the shipped task config.",
+        "BenchMARL MAPPO on the shipped task config with the SB3 runs' settings "
+        "(`SETTINGS` in scripts/learnability_mappo.py; docs/ecosystem.md says why).",
         "",
         f"**Evaluation.** Every run and the paper baseline on the same {args.episodes} "
         f"episodes, seeds {EVAL_SEED}…{EVAL_SEED + args.episodes - 1}, with the honest "
