@@ -429,10 +429,9 @@ def _copies(
             vector = groups[g, 3] == 1
             for m in range(first_m, first_m + cnt):
                 a, h, c = cons[m, 1], cons[m, 2], cons[m, 3]
-                e = ERROR(
-                    code, _leg(q, b, a, h, d), _leg(q, b, a, c, d),
-                    (ctarget[m, 0], ctarget[m, 1], ctarget[m, 2]), True, d,
-                )  # fmt: skip
+                r1 = _leg(q, b, a, h, d)
+                r2 = r1 if c == h else _leg(q, b, a, c, d)  # an edge repeats its head
+                e = ERROR(code, r1, r2, (ctarget[m, 0], ctarget[m, 1], ctarget[m, 2]), True, d)
                 err[m, 0], err[m, 1], err[m, 2] = e
                 if vector:
                     mag = np.sqrt(_sq(err[m, 0], err[m, 1], err[m, 2], d))
