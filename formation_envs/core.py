@@ -27,13 +27,17 @@ Array = np.ndarray
 
 #: From this many entries on :func:`all_finite` checks a sum first (one pass, no bool array).
 SUM_CHECK_MIN = 1 << 14
-#: The info quantities of the fused pass, in the order of ``engine.INFO_KEYS``.
+#: The info quantities of the fused pass (``engine.INFO_KEYS`` but the control effort; the
+#: closest pair's indices are those of :func:`~formation_envs.proximity.closest_pairs` up to
+#: ``kernels_numba.ALL_PAIRS_MAX`` agents, else ``kernels_numba.NOT_PAIRED``).
 MEASURED_KEYS: tuple[str, ...] = (
     "hamiltonian",
     "formation_error",
     "velocity_error",
     "min_distance",
     "min_constraint_distance",
+    "closest_i",
+    "closest_j",
 )
 
 _all = np.logical_and.reduce  # x.all(axis=None), without the method's Python-level dispatch

@@ -21,6 +21,7 @@ from formation_envs.config import EnvConfig, check_positions, sample_start
 from formation_envs.constraints import einsum
 from formation_envs.core import FormationSim
 from formation_envs.errors import ActionError, ConfigError, ResetNeededError, did_you_mean
+from formation_envs.kernels_numba import ALL_PAIRS_MAX
 from formation_envs.perturbations import Perturbations
 from formation_envs.proximity import closest_pairs, neighbour_block
 from formation_envs.seeding import check_seed
@@ -420,11 +421,14 @@ class Engine:
         same pass also builds the observations :meth:`observations` returns next)."""
         sim = self.sim
         out = sim.infos()
+        closest = out.pop("closest_i"), out.pop("closest_j")  # placed last, as INFO_KEYS
         out["control_effort"] = np.zeros(self.num_envs) if effort is None else effort
         if self.perturb is not None:  # failure-aware values, plus the conditions' own keys
             self.perturb.update_infos(out, sim, self.steps, self.saturated)
-        _, i, j = closest_pairs(sim.q, self._present())
-        out["closest_i"], out["closest_j"] = i.astype(float), j.astype(float)
+        if self._removes or self.config.n_agents > ALL_PAIRS_MAX:  # not from the fused pass
+            _, i, j = closest_pairs(sim.q, self._present())
+            closest = i.astype(float), j.astype(float)
+        out["closest_i"], out["closest_j"] = closest
         return out
 
     def _present(self, idx: Array | None = None) -> Array | None:

@@ -38,8 +38,13 @@ PARALLEL_MIN_COPIES = 1024
 #: The parallel kernel splits the copies into this many slices per thread (scheduled as the
 #: threading layer does; more slices even out a thread that starts late).
 CHUNKS_PER_THREAD = 4
-#: Up to this many agents the smallest distance checks every pair; above, a sweep along x.
+#: Up to this many agents the smallest distance checks every pair (and the pass names the
+#: closest pair); above, a sweep along x.
 ALL_PAIRS_MAX = 32
+#: The closest-pair indices of a formation larger than ALL_PAIRS_MAX (not computed here).
+NOT_PAIRED = -2
+#: The rows of the pass's infos: ``core.MEASURED_KEYS``.
+MEASURED = 7
 
 # meta[...] indices of the plan's integer settings
 _D, _K, _SIZE, _SLOT, _OFF_ERR, _OFF_R1, _OFF_R2, _HAS_O2, _SCALAR, _NPAIRS = range(10)
@@ -392,8 +397,8 @@ def _copies(
     want_obs,
 ):
     """Copies lo … hi − 1: infos[:, b] (H^cl, max |e|, max |ξ_i|, min distance, min
-    constraint distance), cerr[b] (|e| per constraint, formation order: ``corder``) and, with
-    ``want_obs``, obs[b] and finite[b]. One function body, no
+    constraint distance, the closest pair's i < j), cerr[b] (|e| per constraint, formation
+    order: ``corder``) and, with ``want_obs``, obs[b] and finite[b]. One function body, no
     per-copy call or view: numba counts references to every array a call or a view takes,
     atomically, which costs more than a copy's arithmetic."""
     n, m_all, d = q.shape[1], cons.shape[0], meta[_D]
@@ -464,6 +469,7 @@ def _copies(
             )
             best_c = s if p == 0 else _min(best_c, s)
         best = best_c
+        near, ci, cj = np.inf, -1, -1  # the closest pair: the first in row-major order, no NaN
         if n <= ALL_PAIRS_MAX:
             for i in range(n):
                 for j in range(i + 1, n):
@@ -474,7 +480,12 @@ def _copies(
                         d,
                     )
                     best = _min(best, s)
-        else:  # sweep along x: a pair whose x-gap² reaches the best so far cannot beat it
+                    if s < near:
+                        near, ci, cj = s, i, j
+        else:
+            # sweep along x: a pair whose x-gap² reaches the best so far cannot beat it; the
+            # closest pair's indices are left to proximity.closest_pairs
+            ci = cj = NOT_PAIRED
             order = np.argsort(q[b, :, 0])
             for ii in range(n):
                 i = order[ii]
@@ -489,6 +500,7 @@ def _copies(
                     best = _min(best, s)
         infos[3, b] = np.sqrt(best)
         infos[4, b] = np.sqrt(best_c)
+        infos[5, b], infos[6, b] = ci, cj
         if not want_obs:
             continue
         # the observation's stacked error rows (R + 1, d): edge errors, incidence slot errors, 0
@@ -657,12 +669,12 @@ def measure(
     obs_dtype: np.dtype | type | None,
     threads: int,
 ) -> tuple[Array, Array, Array | None, Array | None]:
-    """The fused pass of B copies (C-contiguous float64 arrays): ``infos`` (5, B) in
+    """The fused pass of B copies (C-contiguous float64 arrays): ``infos`` (MEASURED, B) in
     :data:`~formation_envs.core.MEASURED_KEYS` order, |e| per constraint (B, C) in
     ``formation.constraints`` order (``Formation.constraint_errors``' numbers) and, unless
     ``obs_dtype`` is None, the observations (B, N, size) and per-copy finiteness (B,)."""
     bsz, n = q.shape[0], q.shape[1]
-    infos = np.empty((5, bsz))
+    infos = np.empty((MEASURED, bsz))
     cerr = np.empty((bsz, plan.corder.shape[0]))
     if obs_dtype is None:
         obs, finite = plan.no_obs

@@ -10,6 +10,7 @@ from formation_envs.constraints.dispatch import slot_errors
 from formation_envs.core import FormationSim, _Measured
 from formation_envs.dynamics import ZOHCoefficients, closed_loop_hamiltonian, zoh_apply
 from formation_envs.engine import Engine
+from formation_envs.kernels_numba import ALL_PAIRS_MAX, NOT_PAIRED
 from formation_envs.perturbations import Perturbations, saturate
 
 #: Relative tolerance between the compiled pass and this reference (round-off only).
@@ -19,6 +20,23 @@ RTOL = 1e-12
 def _pair_min(q: np.ndarray, pairs: np.ndarray) -> np.ndarray:
     diff = q[:, pairs[:, 1]] - q[:, pairs[:, 0]]
     return np.sqrt(np.min(np.sum(diff * diff, axis=-1), axis=1))
+
+
+def _closest(q: np.ndarray, pairs: np.ndarray) -> dict[str, np.ndarray]:
+    """The closest pair (i < j, the first in row-major order; NaN distances never count) as
+    floats, (−1, −1) without one; ``NOT_PAIRED`` above the all-pairs size."""
+    bsz, n = q.shape[:2]
+    if n > ALL_PAIRS_MAX or not len(pairs):
+        fill = np.full(bsz, float(NOT_PAIRED if n > ALL_PAIRS_MAX else -1))
+        return {"closest_i": fill, "closest_j": fill.copy()}
+    diff = q[:, pairs[:, 1]] - q[:, pairs[:, 0]]
+    d2 = np.sum(diff * diff, axis=-1)
+    d2 = np.where(np.isnan(d2), np.inf, d2)
+    k = np.argmin(d2, axis=1)
+    found = np.isfinite(d2[np.arange(bsz), k])
+    i = np.where(found, pairs[k, 0], -1).astype(float)
+    j = np.where(found, pairs[k, 1], -1).astype(float)
+    return {"closest_i": i, "closest_j": j}
 
 
 def infos(sim: FormationSim) -> dict[str, np.ndarray]:
@@ -34,6 +52,7 @@ def infos(sim: FormationSim) -> dict[str, np.ndarray]:
         "velocity_error": np.sqrt(np.max(xi2, axis=1)),
         "min_distance": _pair_min(q, every),
         "min_constraint_distance": _pair_min(q, f.sensing_pairs),
+        **_closest(q, every),
     }
 
 
