@@ -43,6 +43,9 @@ from formation_rl.config import EVAL_SEED, LOCAL_REWARD
 N_ENVS = 32
 #: Frames (formation steps of all copies) per MAPPO iteration: 8 episodes of 400 steps.
 FRAMES_PER_BATCH = 3200
+#: torch's intra-op threads of a run (train.py's default): the formation copies are stepped
+#: in the same process, and two runs share the 2-core machine the table was computed on.
+TORCH_THREADS = 1
 #: Where the runs differ from BenchMARL's default MAPPO (module docstring).
 SETTINGS = {
     "use_tanh_normal": False,  # Gaussian actions, clipped to ±1 by ClipTransform
@@ -125,6 +128,7 @@ class TorchPolicy:
 
 
 def main(argv: list[str]) -> int:
+    torch.set_num_threads(TORCH_THREADS)
     defaults = "--benchmarl-defaults" in argv
     task_name, cond, seed, steps, episodes, out = [a for a in argv if a != "--benchmarl-defaults"]
     seed, steps, episodes, out = int(seed), int(steps), int(episodes), Path(out)
