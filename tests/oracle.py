@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from formation_envs.constraints.dispatch import slot_errors
 from formation_envs.core import FormationSim, _Measured
 from formation_envs.dynamics import ZOHCoefficients, closed_loop_hamiltonian, zoh_apply
 from formation_envs.engine import Engine
@@ -151,22 +150,13 @@ class NumpyPerturbations(Perturbations):
             n1, n2 = pn.take(self._pair1, axis=2), pn.take(self._pair2, axis=2)
             r1, w1 = r1 + n1[:, 0], w1 + n1[:, 1]
             r2, w2 = r2 + n2[:, 0], w2 + n2[:, 1]
-        static = self.builder._static
-        rows = np.broadcast_to(static, (bsz, *static.shape)).copy()
-        off = lay.slot_offsets
-        rows[..., off["error"]] = slot_errors(inc.kind, inc.is_vertex, inc.target, r1, r2)
-        rows[..., off["r1"]] = r1
-        rows[..., off["w1"]] = w1
-        rows[..., off["r2"]] = r2
-        rows[..., off["w2"]] = w2
+        obs = self.builder.build_generic(qm, sim.qdot, sim.target_velocity, (r1, w1, r2, w2))
         failed = self.failed(steps) if cond.fails else None
         masked = failed is not None and bool(failed.any())
         if masked:  # constraints of a failed agent drop out of its members' slots
-            rows = rows * self.active(failed)[:, inc.constraint, None]
-        obs = np.zeros((bsz, self.n, lay.size))
-        slots = obs[..., lay.slots].reshape(bsz, self.n, lay.max_degree, lay.slot_size)
-        slots[:, inc.agent, inc.slot] = rows
-        obs[..., lay.velocity_error] = sim.qdot - sim.target_velocity[:, None, :]
+            slots = obs[..., lay.slots].reshape(bsz, self.n, lay.max_degree, lay.slot_size)
+            slots[:, inc.agent, inc.slot] *= self.active(failed)[:, inc.constraint, None]
+            obs[..., lay.slots] = slots.reshape(bsz, self.n, -1)
         if cond.noisy:
             own = self._noise[:, 2 * p * d :].reshape(bsz, self.n, d)
             obs[..., lay.velocity_error] += cond.obs_noise_std * own
